@@ -1,0 +1,289 @@
+"""The content-addressed stage cache (DESIGN §5).
+
+Layout under the cache directory::
+
+    objects/<stage>/<key>/        a committed entry: one file/dir per output + meta.json
+    tmp/<stage>-<key>-<host>-<pid>-<rand>/   an entry being written (holds .lock, flock'ed by its writer)
+    locks/<key>.lock              per-entry compute lock (flock)
+
+Commit protocol: outputs are written into a fresh tmp dir, the metadata record
+(meta.json) is written last, then the tmp dir is renamed into ``objects/`` with
+one atomic ``os.replace``. An entry therefore exists exactly when its directory
+with its record exists; a crash at any instant leaves at most a tmp dir, which the
+next run removes (only when no live writer holds its lock).
+
+Concurrency (two ``lampflow run`` on one cache): safe by construction *and* locked.
+Safe, because entries are immutable and their content is a function of the key
+(whichever writer's rename wins, the entry is complete and correct; the loser
+discards its copy). Locked, because a writer holds ``locks/<key>.lock``
+(``fcntl.flock``) while computing, so a second run waits for the entry instead of
+computing it twice. flock works between processes of one host and over NFS
+(emulated by fcntl byte-range locks on Linux).
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import io
+import json
+import os
+import secrets
+import shutil
+import socket
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pandas as pd
+
+from .artifacts import ArrayTree, to_jsonable
+
+META = "meta.json"
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(to_jsonable(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def digest_json(obj: Any) -> str:
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+class Cache:
+    """A stage cache rooted at ``root`` (created on first write)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).resolve()
+
+    # --- paths -------------------------------------------------------------------------
+    def entry_dir(self, stage: str, key: str) -> Path:
+        return self.root / "objects" / stage / key
+
+    def has(self, stage: str, key: str) -> bool:
+        return (self.entry_dir(stage, key) / META).is_file()
+
+    def meta(self, stage: str, key: str) -> dict:
+        return json.loads((self.entry_dir(stage, key) / META).read_text())
+
+    def entries(self, stage: str | None = None) -> Iterator[tuple[str, str, Path]]:
+        """Committed entries ``(stage, key, dir)``."""
+        base = self.root / "objects"
+        if not base.is_dir():
+            return
+        for sdir in sorted(base.iterdir()):
+            if stage is not None and sdir.name != stage:
+                continue
+            for e in sorted(sdir.iterdir()):
+                if (e / META).is_file():
+                    yield sdir.name, e.name, e
+
+    # --- locking and cleaning ----------------------------------------------------------
+    @contextlib.contextmanager
+    def compute_lock(self, key: str):
+        """Exclusive per-entry lock held while an entry is computed and committed."""
+        d = self.root / "locks"
+        d.mkdir(parents=True, exist_ok=True)
+        with open(d / f"{key}.lock", "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def clean_leftovers(self) -> int:
+        """Remove tmp dirs of crashed writers (those whose lock nobody holds). Returns how many."""
+        tmp = self.root / "tmp"
+        if not tmp.is_dir():
+            return 0
+        removed = 0
+        for d in tmp.iterdir():
+            lock = d / ".lock"
+            try:
+                fh = open(lock, "a+")
+            except OSError:
+                shutil.rmtree(d, ignore_errors=True)
+                removed += 1
+                continue
+            with fh:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue  # a live writer
+                shutil.rmtree(d, ignore_errors=True)
+                removed += 1
+        # entry dirs without a record cannot arise from the rename protocol, but an
+        # older or hand-edited cache may hold them: they do not exist, so drop them
+        for sdir in (self.root / "objects").glob("*") if (self.root / "objects").is_dir() else []:
+            for e in sdir.iterdir():
+                if not (e / META).is_file():
+                    shutil.rmtree(e, ignore_errors=True)
+                    removed += 1
+        return removed
+
+    # --- writing -----------------------------------------------------------------------
+    @contextlib.contextmanager
+    def writer(self, stage: str, key: str):
+        """Yield a tmp dir to write outputs into; :meth:`commit` it, or it is removed."""
+        tmp_root = self.root / "tmp"
+        tmp_root.mkdir(parents=True, exist_ok=True)
+        d = tmp_root / f"{stage}-{key[:16]}-{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
+        d.mkdir()
+        lock = open(d / ".lock", "a+")
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield d
+        finally:
+            lock.close()
+            if d.exists():
+                shutil.rmtree(d, ignore_errors=True)
+
+    def commit(self, tmpdir: Path, stage: str, key: str, meta: dict) -> bool:
+        """Write the record last and rename into place. False if another writer committed first."""
+        rec = tmpdir / META
+        rec.write_text(json.dumps(to_jsonable(meta), indent=1, sort_keys=True))
+        final = self.entry_dir(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(tmpdir, final)
+        except OSError:
+            if self.has(stage, key):
+                return False
+            raise
+        (final / ".lock").unlink(missing_ok=True)  # kept until the rename so cleaners never take a live dir
+        _fsync_dir(final.parent)
+        return True
+
+    def remove(self, stage: str, key: str) -> None:
+        d = self.entry_dir(stage, key)
+        if d.exists():
+            trash = self.root / "tmp" / f"trash-{key[:16]}-{secrets.token_hex(4)}"
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(d, trash)   # atomic disappearance, then delete at leisure
+            shutil.rmtree(trash, ignore_errors=True)
+
+    def size_bytes(self, stage: str | None = None) -> int:
+        total = 0
+        for _, _, d in self.entries(stage):
+            for p in d.rglob("*"):
+                if p.is_file():
+                    total += p.stat().st_size
+        return total
+
+
+# --- formats ---------------------------------------------------------------------------
+
+def write_output(d: Path, name: str, fmt: str, value: Any) -> None:
+    """Write one output value in its declared format into entry dir ``d``."""
+    if fmt == "parquet":
+        if not isinstance(value, pd.DataFrame):
+            raise TypeError(f"output '{name}' must be a pandas DataFrame, got {type(value).__name__}")
+        value.to_parquet(d / f"{name}.parquet", index=False, engine="pyarrow", compression="zstd")
+    elif fmt == "zarr":
+        if not isinstance(value, ArrayTree):
+            raise TypeError(f"output '{name}' must be an ArrayTree, got {type(value).__name__}")
+        write_zarr(d / f"{name}.zarr", value)
+    elif fmt == "xml":
+        if not isinstance(value, (bytes, bytearray)):
+            raise TypeError(f"output '{name}' must be bytes, got {type(value).__name__}")
+        (d / f"{name}.xml").write_bytes(bytes(value))
+    elif fmt == "json":
+        (d / f"{name}.json").write_text(json.dumps(to_jsonable(value), indent=1, sort_keys=True))
+    elif fmt == "files":
+        if not isinstance(value, dict):
+            raise TypeError(f"output '{name}' must be a dict of relative path -> bytes")
+        root = (d / name).resolve()
+        root.mkdir()
+        for rel, content in sorted(value.items()):
+            p = (root / rel).resolve()
+            if not p.is_relative_to(root):
+                raise ValueError(f"output '{name}': file path {rel!r} escapes the output directory")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(content if isinstance(content, (bytes, bytearray)) else str(content).encode())
+    else:  # pragma: no cover - pipeline validation rejects unknown formats
+        raise ValueError(fmt)
+
+
+def read_output(d: Path, name: str, fmt: str) -> Any:
+    if fmt == "parquet":
+        return pd.read_parquet(d / f"{name}.parquet", engine="pyarrow")
+    if fmt == "zarr":
+        return read_zarr(d / f"{name}.zarr")
+    if fmt == "xml":
+        return (d / f"{name}.xml").read_bytes()
+    if fmt == "json":
+        return json.loads((d / f"{name}.json").read_text())
+    if fmt == "files":
+        root = d / name
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    raise ValueError(fmt)
+
+
+def output_path(d: Path, name: str, fmt: str) -> Path:
+    return d / (name if fmt == "files" else f"{name}.{fmt}")
+
+
+def write_zarr(path: Path, tree: ArrayTree) -> None:
+    """ArrayTree → zarr v3 group (zstd-compressed; one chunk per array up to 64 MiB)."""
+    import zarr
+    from zarr.codecs import ZstdCodec
+    from zarr.storage import LocalStore
+
+    root = zarr.open_group(store=LocalStore(str(path)), mode="w", zarr_format=3)
+    root.attrs.update(to_jsonable(tree.attrs.get("", {})))
+    made = {""}
+    for gpath in sorted(set(tree.attrs) | {k.rsplit("/", 1)[0] for k in tree if "/" in k}):
+        parts = gpath.split("/") if gpath else []
+        for i in range(1, len(parts) + 1):
+            sub = "/".join(parts[:i])
+            if sub not in made:
+                root.require_group(sub)
+                made.add(sub)
+        if gpath:
+            root[gpath].attrs.update(to_jsonable(tree.attrs.get(gpath, {})))
+    for k in sorted(tree):
+        arr = np.ascontiguousarray(tree[k])
+        if arr.dtype == object:
+            raise TypeError(f"array {k!r} has dtype object; store strings in attrs or as fixed-width bytes")
+        row_bytes = max(1, arr.nbytes // max(1, arr.shape[0] if arr.ndim else 1))
+        chunk0 = max(1, min(arr.shape[0] if arr.ndim else 1, (64 << 20) // row_bytes))
+        chunks = (chunk0,) + arr.shape[1:] if arr.ndim else ()
+        a = root.create_array(k, shape=arr.shape, dtype=arr.dtype, chunks=chunks or None,
+                              compressors=ZstdCodec(level=3), fill_value=0)
+        if arr.size:
+            a[...] = arr
+
+
+def read_zarr(path: Path) -> ArrayTree:
+    import zarr
+    from zarr.storage import LocalStore
+
+    root = zarr.open_group(store=LocalStore(str(path), read_only=True), mode="r")
+    tree = ArrayTree(attrs={"": dict(root.attrs)})
+
+    def walk(group, prefix):
+        for name, member in sorted(group.members(), key=lambda kv: kv[0]):
+            p = f"{prefix}{name}"
+            if isinstance(member, zarr.Group):
+                if member.attrs:
+                    tree.attrs[p] = dict(member.attrs)
+                walk(member, p + "/")
+            else:
+                tree[p] = member[...]
+    walk(root, "")
+    return tree
+
+
+def dataframe_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False, engine="pyarrow")
+    return buf.getvalue()

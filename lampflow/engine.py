@@ -1,0 +1,736 @@
+"""The engine: plan a survey's DAG of cached stage entries and run it on dask.
+
+Knows nothing about lamps. It reads pipeline.yaml and survey.yaml, opens frames
+and poses, loads the declared sources, computes every entry's cache key up front
+(keys depend on lineage: stage, code digest, parameters, the keys of its inputs),
+schedules the entries that are not committed yet — per-frame stages as one dask
+task per stage per batch of consecutive frames, global stages after all batches —
+and publishes declared outputs into the survey's reports directory.
+
+Tasks return only cache keys; every task reads its inputs from and writes its
+outputs to the cache, so sync, threads, processes, a ``LocalCluster`` and a remote
+cluster all produce the same entries (the cache must be on storage every worker
+sees).
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import os
+import pickle
+import platform
+import shutil
+import socket
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from .artifacts import ArrayTree
+from .cache import Cache, canonical_json, dataframe_bytes, digest_json, output_path, read_output, write_output
+from .camera import Camera, read_camera_yaml
+from .errors import InputError, PipelineError
+from .frames import FrameSource, open_frame_source
+from .pipeline import Pipeline, StageSpec, import_object, load_pipeline
+from .poses import interpolate, read_tum
+from .survey import Survey, load_survey
+
+#: bump when the engine changes how entries are computed or stored
+ENGINE_FORMAT = 1
+FRAMES = "frames"              # the engine's own per-batch frame-check entries
+FRAME_SAMPLES_COUNT = 6
+
+
+def project_root() -> Path:
+    return Path(__file__).resolve().parent.parent
+
+
+# ------------------------------------------------------------------------------------
+# per-process memo of expensive, immutable things (pipelines, sources, global entries)
+
+@functools.lru_cache(maxsize=8)
+def _pipeline(path: str) -> Pipeline:
+    return load_pipeline(path)
+
+
+_VALUES: dict[str, Any] = {}
+_VALUES_LOCK = threading.Lock()
+
+
+def _memo(key: str, make: Callable[[], Any]) -> Any:
+    with _VALUES_LOCK:
+        if key in _VALUES:
+            return _VALUES[key]
+    value = make()
+    with _VALUES_LOCK:
+        if len(_VALUES) > 64:
+            _VALUES.clear()
+        _VALUES.setdefault(key, value)
+        return _VALUES[key]
+
+
+def file_digest(paths) -> str:
+    h = hashlib.sha256()
+    for p in sorted(Path(p) for p in paths):
+        h.update(p.name.encode())
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------
+# the plan
+
+@dataclass
+class Task:
+    id: str                       # dask key: "stage:batch" or "stage"
+    stage: str
+    key: str
+    batch: int | None
+    frame_ids: list[int] | None   # frames of the batch (per-frame stages and frame checks)
+    inputs: dict[str, str]        # input name -> upstream entry key / source digest
+    deps: list[str]               # task ids read
+
+
+@dataclass
+class Context:
+    """Everything a task needs, picklable (sent to worker processes)."""
+
+    pipeline_path: str
+    cache_root: str
+    run_id: str
+    survey_path: str | None
+    source_paths: dict[str, str | None]
+    source_digests: dict[str, str]
+    params: dict[str, dict[str, Any]]
+    frames_source: FrameSource | None
+    frame_table: pd.DataFrame | None     # frame_id, t, pose_ok, pose_reason, tx..qw
+    camera: Camera | None
+    T_D_C: np.ndarray | None
+    batches: list[list[int]] = field(default_factory=list)          # frame ids of each batch
+    batch_keys: dict[str, list[str]] = field(default_factory=dict)  # per-frame stage (and "frames") -> key per batch
+
+
+@dataclass
+class Plan:
+    ctx: Context
+    tasks: dict[str, Task]
+    stages: list[str]             # stages (and "frames") in run order
+    n_frames_total: int
+    n_frames_posed: int
+
+    def stage_tasks(self, stage: str) -> list[Task]:
+        return [t for t in self.tasks.values() if t.stage == stage]
+
+
+def stage_params(pipeline: Pipeline, overrides: dict, stage: str) -> dict:
+    p = dict(pipeline.stages[stage].params)
+    p.update(overrides.get(stage, {}))
+    return p
+
+
+def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
+               source_paths: dict[str, Path | None] | None = None, batch_size: int | None = None,
+               until: str | None = None) -> Plan:
+    """Validate every input and compute every entry's key. Raises InputError on bad input."""
+    pipeline = _pipeline(str(Path(pipeline_path).resolve()))
+    run_id = uuid.uuid4().hex
+    digests: dict[str, str] = {}
+    frames_source = frame_table = camera = T_D_C = None
+    if survey is not None:
+        frames_source = open_frame_source(survey.frames, survey.base, survey.path)
+        camera = read_camera_yaml(survey.intrinsics)
+        T_D_C = survey.T_D_C
+        traj = read_tum(survey.poses)
+        ids = frames_source.frame_ids
+        times = frames_source.times[ids]
+        tq, ok, reason = interpolate(traj, times, survey.max_gap_s, survey.on_gap)
+        frame_table = pd.DataFrame({"frame_id": ids.astype(np.int64), "t": times, "pose_ok": ok,
+                                    "pose_reason": reason})
+        for i, c in enumerate(("tx", "ty", "tz", "qx", "qy", "qz", "qw")):
+            frame_table[c] = tq[:, i]
+        digests["frame"] = frames_source.digest()
+        digests["camera"] = file_digest([survey.intrinsics])
+        digests["extrinsic"] = hashlib.sha256(np.round(T_D_C, 12).tobytes()).hexdigest()
+        digests["frame_poses"] = hashlib.sha256(dataframe_bytes(frame_table)).hexdigest()
+        source_paths = dict(survey.sources)
+        overrides = survey.params
+        batch_size = batch_size or survey.batch_size
+    else:
+        overrides = {}
+        batch_size = batch_size or 32
+    source_paths = {k: (str(v) if v is not None else None) for k, v in (source_paths or {}).items()}
+    for name, spec in pipeline.sources.items():
+        path = source_paths.get(name)
+        if path is None:
+            if spec.required:
+                raise InputError(survey.path if survey else None, spec.field, "required source is missing")
+            digests[name] = "absent"
+            continue
+        value, files = _load_source(pipeline, name, path)
+        digests[name] = file_digest(files)
+        _VALUES[f"source:{name}:{digests[name]}"] = value
+
+    wanted = set(pipeline.stages)
+    if until is not None:
+        if until not in pipeline.stages:
+            raise InputError(None, "--until", f"unknown stage '{until}'; stages: {', '.join(pipeline.stages)}")
+        wanted = pipeline.ancestors(until) | {until}
+    needs_frames = any(pipeline.stages[s].per_frame or any(r.kind == "source" and r.name.startswith("frame")
+                                                           for r in pipeline.stages[s].inputs.values())
+                       for s in wanted)
+    if needs_frames and survey is None:
+        raise InputError(None, None, "these stages need a survey (frames and poses)")
+
+    tasks: dict[str, Task] = {}
+    batches: list[list[int]] = []
+    if survey is not None:
+        posed = frame_table.loc[frame_table.pose_ok, "frame_id"].to_list()
+        batches = [posed[i:i + batch_size] for i in range(0, len(posed), batch_size)]
+        for b, fids in enumerate(batches):
+            key = digest_json({"engine": ENGINE_FORMAT, "stage": FRAMES, "frames": digests["frame"],
+                               "ids": fids})
+            tasks[f"{FRAMES}:{b}"] = Task(f"{FRAMES}:{b}", FRAMES, key, b, fids, {"frame": digests["frame"]}, [])
+    frames_keys = [tasks[f"{FRAMES}:{b}"].key for b in range(len(batches))]
+    if survey is not None:
+        digests["frame_index"] = digest_json([digests["frame_poses"], frames_keys])
+        digests["frame_samples"] = digest_json([digests["frame_index"], digests["frame"], FRAME_SAMPLES_COUNT])
+
+    for sname in pipeline.stages:
+        if sname not in wanted:
+            continue
+        st = pipeline.stages[sname]
+        code = pipeline.code_digest(sname)
+        params = stage_params(pipeline, overrides, sname)
+        per_batch = range(len(batches)) if st.per_frame else [None]
+        for b in per_batch:
+            inputs, deps = {}, []
+            if b is not None:
+                deps.append(f"{FRAMES}:{b}")
+            for iname, ref in st.inputs.items():
+                if ref.kind == "source":
+                    inputs[iname] = digests[ref.name]
+                    if ref.name in ("frame_index", "frame_samples"):
+                        deps.extend(f"{FRAMES}:{i}" for i in range(len(batches)))
+                    continue
+                up = pipeline.stages[ref.name]
+                if up.per_frame and b is None:
+                    ids = [f"{ref.name}:{i}" for i in range(len(batches))]
+                    inputs[iname] = digest_json([tasks[i].key for i in ids])
+                    deps.extend(ids)
+                else:
+                    tid = f"{ref.name}:{b}" if up.per_frame else ref.name
+                    inputs[iname] = tasks[tid].key
+                    deps.append(tid)
+            key_doc = {"engine": ENGINE_FORMAT, "stage": sname, "code": code, "params": params,
+                       "inputs": inputs, "outputs": st.outputs}
+            if b is not None:
+                key_doc["frames"] = tasks[f"{FRAMES}:{b}"].key
+            key = digest_json(key_doc)
+            tid = f"{sname}:{b}" if b is not None else sname
+            tasks[tid] = Task(tid, sname, key, b, batches[b] if b is not None else None, inputs,
+                              sorted(set(deps)))
+
+    ctx = Context(pipeline_path=str(pipeline.path), cache_root=str(Path(cache_root).resolve()), run_id=run_id,
+                  survey_path=str(survey.path) if survey else None, source_paths=source_paths,
+                  source_digests=digests, params=overrides, frames_source=frames_source,
+                  frame_table=frame_table, camera=camera, T_D_C=T_D_C, batches=batches,
+                  batch_keys={s: [tasks[f"{s}:{b}"].key for b in range(len(batches))]
+                              for s in [FRAMES] + [s for s in wanted if pipeline.stages[s].per_frame]})
+    order = ([FRAMES] if batches else []) + [s for s in pipeline.stages if s in wanted]
+    n_total = 0 if frame_table is None else len(frame_table)
+    n_posed = 0 if frame_table is None else int(frame_table.pose_ok.sum())
+    return Plan(ctx, tasks, order, n_total, n_posed)
+
+
+def _load_source(pipeline: Pipeline, name: str, path: str):
+    loader = import_object(pipeline.sources[name].loader, f"source '{name}': loader")
+    value, files = loader(Path(path))
+    return value, [Path(f) for f in files]
+
+
+# ------------------------------------------------------------------------------------
+# running one task
+
+class _PeakRSS:
+    """Samples this process's RSS every 10 ms while a task runs (psutil)."""
+
+    def __init__(self):
+        import psutil
+        self._proc = psutil.Process()
+        self.peak = self._proc.memory_info().rss
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.wait(0.01):
+            self.peak = max(self.peak, self._proc.memory_info().rss)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._proc.memory_info().rss)
+
+
+def _versions() -> dict[str, str]:
+    out = {"lampflow": __version__, "python": platform.python_version()}
+    for mod in ("numpy", "scipy", "cv2", "pandas", "pyarrow", "zarr", "dask"):
+        m = sys.modules.get(mod)
+        if m is not None:
+            out[mod] = getattr(m, "__version__", "?")
+    return out
+
+
+def _source_value(ctx: Context, pipeline: Pipeline, name: str):
+    digest = ctx.source_digests[name]
+    if name == "camera":
+        return ctx.camera
+    if name == "extrinsic":
+        return ctx.T_D_C.copy()
+    if name == "frame_poses":
+        ft = ctx.frame_table
+        return ft.loc[ft.pose_ok, ["frame_id", "t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]].reset_index(drop=True)
+    if name == "frame_index":
+        return _memo(f"frame_index:{digest}", lambda: frame_index(ctx))
+    if name == "frame_samples":
+        return _memo(f"frame_samples:{digest}", lambda: _frame_samples(ctx))
+    if digest == "absent":
+        return None
+    return _memo(f"source:{name}:{digest}", lambda: _load_source(pipeline, name, ctx.source_paths[name])[0])
+
+
+def frame_index(ctx: Context) -> pd.DataFrame:
+    """Every frame of the source: ``frame_id, t, status (ok|skipped), reason``."""
+    ft = ctx.frame_table
+    cache = Cache(ctx.cache_root)
+    decode = {}
+    for key in ctx.batch_keys.get(FRAMES, []):
+        if cache.has(FRAMES, key):
+            d = read_output(cache.entry_dir(FRAMES, key), "frames", "parquet")
+            decode.update(zip(d.frame_id.to_list(), d.reason.to_list()))
+    reason = [r if r else decode.get(fid, "") for fid, r in zip(ft.frame_id, ft.pose_reason)]
+    return pd.DataFrame({"frame_id": ft.frame_id.to_numpy(), "t": ft.t.to_numpy(),
+                         "status": ["ok" if not r else "skipped" for r in reason], "reason": reason})
+
+
+def _frame_samples(ctx: Context) -> dict[int, np.ndarray]:
+    idx = frame_index(ctx)
+    ok = idx.loc[idx.status == "ok", "frame_id"].to_numpy()
+    if not len(ok):
+        return {}
+    pick = np.unique(ok[np.linspace(0, len(ok) - 1, min(FRAME_SAMPLES_COUNT, len(ok))).round().astype(int)])
+    return {fid: img for fid, img, _ in ctx.frames_source.read(pick) if img is not None}
+
+
+_LAST_DECODED: dict[str, Any] = {}
+
+
+def _decode_batch(ctx: Context, fids: list[int]) -> dict[int, np.ndarray]:
+    """Decode a batch's frames; the last batch decoded is kept per process (stages of one batch reuse it)."""
+    k = f"{ctx.source_digests['frame']}:{fids[0]}:{fids[-1]}:{len(fids)}" if fids else ""
+    if _LAST_DECODED.get("key") == k:
+        return _LAST_DECODED["frames"]
+    frames = {fid: img for fid, img, _ in ctx.frames_source.read(fids) if img is not None}
+    _LAST_DECODED.clear()
+    _LAST_DECODED.update(key=k, frames=frames)
+    return frames
+
+
+def _load_entry_output(cache: Cache, stage: StageSpec, key: str, output: str):
+    return read_output(cache.entry_dir(stage.name, key), output, stage.outputs[output])
+
+
+def save_plan(plan: Plan) -> Path:
+    """Write the plan once where every worker can read it (tasks then carry only ids)."""
+    d = Path(plan.ctx.cache_root) / "plans"
+    d.mkdir(parents=True, exist_ok=True)
+    now = time.time()
+    for old in d.glob("*.pickle"):   # plans of runs long finished or crashed
+        with contextlib.suppress(OSError):
+            if now - old.stat().st_mtime > 7 * 86400:
+                old.unlink()
+    path = d / f"{plan.ctx.run_id}.pickle"
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump(plan, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+    return path
+
+
+@functools.lru_cache(maxsize=4)
+def _saved_plan(cache_root: str, run_id: str) -> Plan:
+    with open(Path(cache_root) / "plans" / f"{run_id}.pickle", "rb") as fh:
+        return pickle.load(fh)
+
+
+@dataclass(frozen=True)
+class TaskRef:
+    """What a dask task carries: where the saved plan is and which task to run.
+
+    An object, not a string: dask would read a string equal to a graph key as a dependency.
+    """
+
+    cache_root: str
+    run_id: str
+    task_id: str
+
+
+def run_saved_task(ref: TaskRef, *deps) -> str:
+    """The dask task: look the task up in the saved plan and run it."""
+    plan = _saved_plan(ref.cache_root, ref.run_id)
+    return run_task(plan.ctx, plan.tasks[ref.task_id])
+
+
+def run_task(ctx: Context, task: Task) -> str:
+    """Compute and commit one entry unless it is already committed. Returns its key."""
+    cache = Cache(ctx.cache_root)
+    if cache.has(task.stage, task.key):
+        return task.key
+    try:
+        import cv2
+        cv2.setNumThreads(1)
+    except Exception:  # noqa: BLE001 - OpenCV missing is reported where it is used
+        pass
+    with cache.compute_lock(task.key):
+        if cache.has(task.stage, task.key):
+            return task.key
+        t0 = time.perf_counter()
+        started = time.time()
+        with _PeakRSS() as rss:
+            if task.stage == FRAMES:
+                outputs, formats, extra = _compute_frames(ctx, task)
+            else:
+                outputs, formats, extra = _compute_stage(ctx, task)
+        seconds = time.perf_counter() - t0
+        meta = {"key": task.key, "stage": task.stage, "batch": task.batch,
+                "frames": [task.frame_ids[0], task.frame_ids[-1], len(task.frame_ids)] if task.frame_ids else None,
+                "inputs": task.inputs, "params": stage_params(_pipeline(ctx.pipeline_path), ctx.params, task.stage)
+                if task.stage != FRAMES else {},
+                "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak,
+                "host": socket.gethostname(), "pid": os.getpid(), "versions": _versions(), **extra}
+        with cache.writer(task.stage, task.key) as d:
+            for name, value in outputs.items():
+                write_output(d, name, formats[name], value)
+            cache.commit(d, task.stage, task.key, meta)
+    return task.key
+
+
+def _compute_frames(ctx: Context, task: Task):
+    rows = [(fid, "" if img is not None else reason) for fid, img, reason in ctx.frames_source.read(task.frame_ids)]
+    df = pd.DataFrame(rows, columns=["frame_id", "reason"]).astype({"frame_id": "int64", "reason": "str"})
+    return {"frames": df}, {"frames": "parquet"}, {"n_ok": int((df.reason == "").sum()),
+                                                   "n_skipped": int((df.reason != "").sum())}
+
+
+def _check_outputs(stage: StageSpec, result) -> dict:
+    if not isinstance(result, dict) or set(result) != set(stage.outputs):
+        got = sorted(result) if isinstance(result, dict) else type(result).__name__
+        raise PipelineError(f"stage '{stage.name}' returned {got}; pipeline.yaml declares outputs "
+                            f"{sorted(stage.outputs)}")
+    return result
+
+
+def _compute_stage(ctx: Context, task: Task):
+    pipeline = _pipeline(ctx.pipeline_path)
+    stage = pipeline.stages[task.stage]
+    fn = stage.load_function()
+    params = stage_params(pipeline, ctx.params, stage.name)
+    cache = Cache(ctx.cache_root)
+
+    def upstream_value(ref, key):
+        up = pipeline.stages[ref.name]
+        if up.per_frame and not stage.per_frame:
+            parts = [_load_entry_output(cache, up, k, ref.output) for k in ctx.batch_keys[ref.name]]
+            return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"frame_id": []})
+        if up.per_frame:
+            return _load_entry_output(cache, up, key, ref.output)
+        return _memo(f"entry:{ref.name}:{key}:{ref.output}", lambda: _load_entry_output(cache, up, key, ref.output))
+
+    whole = {}
+    for iname, ref in stage.inputs.items():
+        if ref.kind == "source":
+            if ref.name != "frame":
+                whole[iname] = _source_value(ctx, pipeline, ref.name)
+        else:
+            whole[iname] = upstream_value(ref, task.inputs[iname])
+
+    if not stage.per_frame:
+        result = _check_outputs(stage, fn(**whole, params=params))
+        return result, stage.outputs, {}
+
+    checks = read_output(cache.entry_dir(FRAMES, ctx.batch_keys[FRAMES][task.batch]), "frames", "parquet")
+    ok = checks.loc[checks.reason == "", "frame_id"].to_list()
+    images = _decode_batch(ctx, task.frame_ids) if any(r.kind == "source" and r.name == "frame"
+                                                        for r in stage.inputs.values()) else {}
+    per_frame_inputs = {n for n, r in stage.inputs.items()
+                        if r.kind == "stage" and pipeline.stages[r.name].per_frame}
+    grouped = {}
+    for n in per_frame_inputs:
+        v = whole[n]
+        grouped[n] = ({fid: g.drop(columns="frame_id").reset_index(drop=True) for fid, g in v.groupby("frame_id")}
+                      if isinstance(v, pd.DataFrame) else v)
+    collected: dict[str, list] = {o: [] for o in stage.outputs}
+    frame_seconds = {}
+    for fid in ok:
+        kwargs = {}
+        for iname, ref in stage.inputs.items():
+            if ref.kind == "source" and ref.name == "frame":
+                if fid not in images:
+                    break
+                kwargs[iname] = images[fid]
+            elif iname in per_frame_inputs:
+                v = grouped[iname]
+                if isinstance(v, dict):
+                    empty = whole[iname].drop(columns="frame_id").iloc[0:0]
+                    kwargs[iname] = v.get(fid, empty)
+                else:
+                    kwargs[iname] = v.subtree(f"frame_{fid}")
+            else:
+                kwargs[iname] = whole[iname]
+        else:
+            t0 = time.perf_counter()
+            result = _check_outputs(stage, fn(**kwargs, params=params))
+            frame_seconds[int(fid)] = time.perf_counter() - t0
+            for o, v in result.items():
+                collected[o].append((fid, v))
+    outputs = {}
+    for o, fmt in stage.outputs.items():
+        if fmt == "parquet":
+            parts = []
+            for fid, df in collected[o]:
+                if not isinstance(df, pd.DataFrame):
+                    raise PipelineError(f"stage '{stage.name}': output '{o}' must be a DataFrame")
+                df = df.copy()
+                df.insert(0, "frame_id", np.int64(fid))
+                parts.append(df)
+            outputs[o] = (pd.concat(parts, ignore_index=True) if parts
+                          else pd.DataFrame({"frame_id": np.array([], np.int64)}))
+        else:
+            tree = ArrayTree()
+            for fid, sub in collected[o]:
+                if not isinstance(sub, ArrayTree):
+                    raise PipelineError(f"stage '{stage.name}': output '{o}' must be an ArrayTree")
+                for k, arr in sub.items():
+                    tree[f"frame_{fid}/{k}"] = arr
+                for k, a in sub.attrs.items():
+                    tree.attrs[f"frame_{fid}" + (f"/{k}" if k else "")] = a
+                tree.group_attrs(f"frame_{fid}")
+            outputs[o] = tree
+    return outputs, stage.outputs, {"frame_seconds": frame_seconds, "n_frames": len(frame_seconds)}
+
+
+# ------------------------------------------------------------------------------------
+# scheduling
+
+def pending_tasks(plan: Plan, force: set[str] = frozenset()) -> dict[str, Task]:
+    """Tasks whose entries are not committed (``force``d stages count as not committed)."""
+    cache = Cache(plan.ctx.cache_root)
+    return {tid: t for tid, t in plan.tasks.items() if t.stage in force or not cache.has(t.stage, t.key)}
+
+
+def dask_graph(plan: Plan, todo: dict[str, Task]) -> dict:
+    """One dask task per pending entry; committed inputs enter as literal keys."""
+    graph = {}
+    for tid, t in todo.items():
+        args = [d if d in todo else plan.tasks[d].key for d in t.deps]
+        graph[tid] = (run_saved_task, TaskRef(plan.ctx.cache_root, plan.ctx.run_id, tid), *args)
+    return graph
+
+
+class Progress:
+    """A progress bar per stage on a terminal (rich), plain log lines otherwise."""
+
+    def __init__(self, plan: Plan, todo: dict[str, Task], enabled: bool = True, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.totals = {s: len(plan.stage_tasks(s)) for s in plan.stages}
+        self.done = {s: self.totals[s] - sum(1 for t in todo.values() if t.stage == s) for s in plan.stages}
+        self._lock = threading.Lock()
+        self._rich = None
+        self._last_log = 0.0
+        if enabled and getattr(self.stream, "isatty", lambda: False)():
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, \
+                TimeElapsedColumn
+            self._rich = RichProgress(TextColumn("{task.description:>12}"), BarColumn(), MofNCompleteColumn(),
+                                      TimeElapsedColumn(), transient=False)
+            self._ids = {s: self._rich.add_task(s, total=self.totals[s], completed=self.done[s])
+                         for s in plan.stages}
+
+    def __enter__(self):
+        if self._rich:
+            self._rich.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self._rich:
+            self._rich.stop()
+        elif self.enabled:
+            self._log(force=True)
+
+    def task_done(self, task_id: str) -> None:
+        stage = task_id.split(":", 1)[0]
+        with self._lock:
+            self.done[stage] = self.done.get(stage, 0) + 1
+            if self._rich:
+                self._rich.update(self._ids[stage], completed=self.done[stage])
+            elif self.enabled:
+                self._log(force=self.done[stage] == self.totals.get(stage))
+
+    def _log(self, force=False):
+        now = time.monotonic()
+        if not force and now - self._last_log < 2.0:
+            return
+        self._last_log = now
+        parts = [f"{s} {self.done[s]}/{self.totals[s]}" for s in self.totals]
+        print("lampflow: " + ", ".join(parts), file=self.stream, flush=True)
+
+
+def execute(plan: Plan, *, scheduler: str = "sync", workers: int = 1, force: set[str] = frozenset(),
+            progress: bool = True) -> dict:
+    """Run every pending entry of the plan; return a summary."""
+    cache = Cache(plan.ctx.cache_root)
+    cache.root.mkdir(parents=True, exist_ok=True)
+    cleaned = cache.clean_leftovers()
+    for t in plan.tasks.values():
+        if t.stage in force:
+            cache.remove(t.stage, t.key)
+    todo = pending_tasks(plan)
+    graph = dask_graph(plan, todo)
+    t0 = time.perf_counter()
+    plan_file = save_plan(plan) if graph else None
+    try:
+        with Progress(plan, todo, enabled=progress) as bar:
+            if graph:
+                _run_graph(graph, scheduler, workers, bar)
+    finally:
+        if plan_file is not None:
+            plan_file.unlink(missing_ok=True)
+    return {"computed": len(todo), "cached": len(plan.tasks) - len(todo), "seconds": time.perf_counter() - t0,
+            "cleaned_leftovers": cleaned}
+
+
+def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress) -> None:
+    keys = list(graph)
+    if scheduler in ("sync", "threads", "processes"):
+        import dask
+        from dask.callbacks import Callback
+
+        class _Cb(Callback):
+            def _posttask(self, key, result, dsk, state, worker_id):
+                bar.task_done(key)
+
+        get = {"sync": dask.get, "threads": dask.threaded.get, "processes": dask.multiprocessing.get}[scheduler]
+        kwargs = {} if scheduler == "sync" else {"num_workers": workers}
+        if scheduler == "processes":
+            import multiprocessing
+            kwargs["pool"] = None
+            with _Cb(), dask.config.set({"multiprocessing.context": "spawn"}):
+                import concurrent.futures
+                with concurrent.futures.ProcessPoolExecutor(
+                        max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                    kwargs["pool"] = pool
+                    get(graph, keys, **kwargs)
+            return
+        with _Cb():
+            get(graph, keys, **kwargs)
+        return
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler, timeout="30s")
+    try:
+        futures = client.get(graph, keys, sync=False)
+        by_future = dict(zip(futures, keys))
+        for fut in as_completed(futures):
+            fut.result()
+            bar.task_done(by_future[fut])
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# ------------------------------------------------------------------------------------
+# publishing and status
+
+def publish(plan: Plan, reports_dir: Path) -> list[Path]:
+    """Copy the declared ``publish`` outputs of committed global entries into ``reports_dir``.
+
+    Written into a fresh sibling directory and swapped in, so the reports directory is
+    never half-written.
+    """
+    pipeline = _pipeline(plan.ctx.pipeline_path)
+    cache = Cache(plan.ctx.cache_root)
+    items = []
+    for sname in plan.stages:
+        st = pipeline.stages.get(sname)
+        if st is None or not st.publish or st.per_frame or sname not in plan.tasks:
+            continue
+        t = plan.tasks[sname]
+        if not cache.has(sname, t.key):
+            continue
+        for o in st.publish:
+            items.append((output_path(cache.entry_dir(sname, t.key), o, st.outputs[o]), st.outputs[o]))
+    if not items:
+        return []
+    reports_dir = Path(reports_dir).resolve()
+    reports_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = reports_dir.with_name(f".{reports_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    for src, fmt in items:
+        if fmt == "files":
+            shutil.copytree(src, tmp, dirs_exist_ok=True)
+        elif src.is_dir():
+            shutil.copytree(src, tmp / src.name)
+        else:
+            shutil.copy2(src, tmp / src.name)
+    old = reports_dir.with_name(f".{reports_dir.name}.old-{os.getpid()}")
+    if reports_dir.exists():
+        os.replace(reports_dir, old)
+    os.replace(tmp, reports_dir)
+    shutil.rmtree(old, ignore_errors=True)
+    return sorted(p for p in reports_dir.rglob("*") if p.is_file())
+
+
+def status(plan: Plan) -> dict:
+    """Per stage: entries done / expected and their size on disk; frames and why some are skipped."""
+    cache = Cache(plan.ctx.cache_root)
+    out = {"cache": str(cache.root), "stages": {}, "frames": {}}
+    for s in plan.stages:
+        ts = plan.stage_tasks(s)
+        done = [t for t in ts if cache.has(s, t.key)]
+        size = 0
+        for t in done:
+            size += sum(p.stat().st_size for p in cache.entry_dir(s, t.key).rglob("*") if p.is_file())
+        out["stages"][s] = {"done": len(done), "expected": len(ts), "bytes": size}
+    if plan.ctx.frame_table is not None:
+        idx = frame_index(plan.ctx)
+        checked = set()
+        for k in plan.ctx.batch_keys.get(FRAMES, []):
+            if cache.has(FRAMES, k):
+                checked.update(read_output(cache.entry_dir(FRAMES, k), "frames", "parquet").frame_id.to_list())
+        skipped = idx[idx.status == "skipped"]
+        out["frames"] = {"total": len(idx), "posed": plan.n_frames_posed,
+                         "checked": len(checked) + int((idx.reason.isin(["before_poses", "after_poses",
+                                                                         "pose_gap"])).sum()),
+                         "skipped": int(len(skipped)),
+                         "skipped_by_reason": {str(k): int(v) for k, v in skipped.reason.value_counts().items()}}
+    return out

@@ -1,0 +1,1 @@
+"""Stage functions, one module per stage (installed as ``lampflow.stages``); see docs/CONTRACTS.md."""

@@ -1,0 +1,35 @@
+"""Test-only stages for the engine tests (the shipped pipeline lists only real stages)."""
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lampflow.artifacts import ArrayTree
+
+
+def load_note(path: Path):
+    """Toy source loader: the text of a file."""
+    return path.read_text(), [path]
+
+
+def brightness(frame, params):
+    time.sleep(params["sleep_s"])
+    return {"stats": pd.DataFrame({"mean": [float(frame.mean()) * params["gain"]],
+                                   "max": [int(frame.max())]})}
+
+
+def histogram(frame, stats, params):
+    h, _ = np.histogram(frame, bins=params["bins"], range=(0, 256))
+    tree = ArrayTree({"hist": h.astype(np.int64)}, attrs={"": {"mean": float(stats["mean"].iloc[0])}})
+    return {"hist": tree}
+
+
+def summary(stats, frame_poses, note, params):
+    time.sleep(params["sleep_s"])
+    table = pd.DataFrame({"n_frames": [len(stats)], "mean_of_means": [float(stats["mean"].mean())],
+                          "n_posed": [len(frame_poses)]})
+    doc = {"rows": len(stats), "note": note.strip(), "label": params["label"]}
+    return {"table": table, "report": {"summary.json": json.dumps(doc, sort_keys=True).encode(),
+                                       "sub/means.csv": stats.to_csv(index=False).encode()}}
