@@ -13,12 +13,12 @@ stages:
     params: {gain: 1.0, sleep_s: 0.0}
     code: [toy_stages.py]
   histogram:
-    function: toy_stages:histogram
+    function: toy_hist:histogram
     granularity: per_frame
     inputs: {frame: source.frame, stats: brightness.stats}
     outputs: {hist: zarr}
     params: {bins: 16}
-    code: [toy_stages.py]
+    code: [toy_hist.py]
   summary:
     function: toy_stages:summary
     granularity: global

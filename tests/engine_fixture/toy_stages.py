@@ -1,5 +1,6 @@
 """Test-only stages for the engine tests (the shipped pipeline lists only real stages)."""
 import json
+import os
 import time
 from pathlib import Path
 
@@ -15,15 +16,14 @@ def load_note(path: Path):
 
 
 def brightness(frame, params):
+    # test-only side channel: lets the concurrency test count how often each frame is computed
+    log = os.environ.get("LAMPFLOW_TOY_LOG")
+    if log:
+        with open(log, "a") as fh:
+            fh.write(f"{float(frame.mean()):.6f}\n")
     time.sleep(params["sleep_s"])
     return {"stats": pd.DataFrame({"mean": [float(frame.mean()) * params["gain"]],
                                    "max": [int(frame.max())]})}
-
-
-def histogram(frame, stats, params):
-    h, _ = np.histogram(frame, bins=params["bins"], range=(0, 256))
-    tree = ArrayTree({"hist": h.astype(np.int64)}, attrs={"": {"mean": float(stats["mean"].iloc[0])}})
-    return {"hist": tree}
 
 
 def summary(stats, frame_poses, note, params):

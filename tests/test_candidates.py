@@ -1,0 +1,247 @@
+"""Candidates stage (paper §3.2): thresholds, blobs, PnP round trip, filters, table contract."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lampflow.camera import Camera
+from lampflow.catalogue import load_catalogue
+from lampflow.evaluation import corner_error_px
+from lampflow.stages.candidates import (COLUMNS, DEFAULT_PARAMS, correspondence_shifts,
+                                        detect_candidates, filter_reasons, find_blobs,
+                                        histogram_thresholds, order_like_emitter, pose_angles,
+                                        smoothed_histogram, solve_emitter_pose)
+from lampflow.transforms import invert, make_pose, pose_from_row, rotation_angle_deg
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def catalogue():
+    return load_catalogue(ROOT / "catalogue" / "lamps.yaml")[0]
+
+
+CAM = Camera(K=np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), width=640, height=480)
+
+
+def camera_pose(pitch_deg, roll_deg=0.0):
+    """T_W_C of a camera at the origin, pitched up and rolled (world x right, y forward, z up)."""
+    p = np.radians(pitch_deg)
+    x, z = np.array([1.0, 0, 0]), np.array([0, np.cos(p), np.sin(p)])
+    R = np.c_[x, np.cross(z, x), z] @ Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
+    return make_pose(R, [0, 0, 0])
+
+
+def lamp_pose(x, y, z, yaw_deg=0.0, facing=True):
+    """T_W_O of a horizontal ceiling lamp (+z_O down when facing)."""
+    R = Rotation.from_euler("z", yaw_deg, degrees=True) * Rotation.from_euler("x", 180 if facing else 0, degrees=True)
+    return make_pose(R, [x, y, z])
+
+
+def render(polys_px, shape=(480, 640), background=70, seed=0):
+    """Noisy dark frame with anti-aliased saturated polygons (px)."""
+    rng = np.random.default_rng(seed)
+    img = np.clip(rng.normal(background, 8, shape), 0, 255).astype(np.uint8)
+    for poly in polys_px:
+        cv2.fillPoly(img, [np.round(np.asarray(poly) * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+    return img
+
+
+def project_lamp(model, T_W_C, T_W_O):
+    T_C_O = invert(T_W_C) @ T_W_O
+    return T_C_O, CAM.project(T_C_O, model.emitter_corners)
+
+
+# ------------------------------------------------------------------ thresholds
+def synthetic_histogram_image(n_bright, n_saturated, rng, shape=(480, 640)):
+    """Image: Gaussian background around 90, a flat bright band 170–240, a saturated peak."""
+    n = shape[0] * shape[1]
+    vals = np.clip(rng.normal(90, 15, n - n_bright - n_saturated), 0, 160)
+    vals = np.concatenate([vals, rng.uniform(170, 240, n_bright), np.full(n_saturated, 255)])
+    return rng.permutation(vals).astype(np.uint8).reshape(shape)
+
+
+def test_histogram_normalisation_and_smoothing():
+    img = np.full((10, 20), 100, np.uint8)
+    F = smoothed_histogram(img, 1)
+    assert F.sum() == pytest.approx(256) and F[100] == pytest.approx(256)
+    F11 = smoothed_histogram(img, 11)
+    assert np.allclose(F11[95:106], 256 / 11) and F11[94] == 0 and F11[106] == 0
+
+
+def test_thresholds_on_constructed_histograms():
+    rng = np.random.default_rng(0)
+    img = synthetic_histogram_image(6000, 3000, rng)
+    F = smoothed_histogram(img, 11)
+    t_lower, t_upper = histogram_thresholds(F, 1.0, 0.015)
+    # T_L: just past the dense background (its 1.0-density tail ends near 90 + 2σ)
+    assert 120 <= t_lower <= 160
+    assert np.all(F[t_lower:] < 1.0)
+    assert F[t_lower - 1] >= 1.0
+    # T_U: where the histogram rises towards the saturation peak (smoothing reaches 5 bins down)
+    assert 240 <= t_upper <= 252
+    assert np.all(np.diff(F)[t_lower:t_upper] <= 0.015)
+    # Thresholding at T_U keeps the saturated pixels and drops the flat band.
+    assert (img >= t_upper).sum() == pytest.approx(3000, rel=0.05)
+
+
+def test_thresholds_with_huge_saturation_peak_and_without_one():
+    rng = np.random.default_rng(1)
+    img = synthetic_histogram_image(6000, 40000, rng)   # 13 % saturated: F̂[255] ≥ 1
+    F = smoothed_histogram(img, 11)
+    assert F[255] >= 1.0
+    t_lower, t_upper = histogram_thresholds(F)
+    assert 110 <= t_lower <= 160 and t_upper <= 252
+    img = synthetic_histogram_image(6000, 0, rng)       # nothing saturated: T_U = T_L
+    t_lower, t_upper = histogram_thresholds(smoothed_histogram(img, 11))
+    assert 120 <= t_lower <= 160 and t_upper == t_lower
+
+
+# ------------------------------------------------------------------ blobs
+def test_two_tubes_merge_and_separate_lamps_do_not():
+    mask = np.zeros((200, 300), np.uint8)
+    mask[50:56, 40:200] = 255          # tube 1
+    mask[60:66, 40:200] = 255          # tube 2, 4 px dark bar between
+    mask[130:140, 40:200] = 255        # another lamp 64 px away
+    blobs = find_blobs(mask, opening_kernel=3, merge_distance_px=6)
+    assert len(blobs) == 2
+    assert blobs[0]["bbox"] == (40, 50, 200, 66)
+    assert blobs[0]["area"] > 2 * 150 * 4
+    assert len(find_blobs(mask, opening_kernel=3, merge_distance_px=0)) == 3
+    speck = mask.copy()
+    speck[10, 10] = 255                # removed by the opening
+    assert len(find_blobs(speck, 3, 6)) == 2
+
+
+# ------------------------------------------------------------------ PnP
+def test_correspondence_shifts(catalogue):
+    assert correspondence_shifts(catalogue["model_1"], 4) == [0, 1]
+    assert correspondence_shifts(catalogue["model_3"], 4) == [0]
+
+
+@pytest.mark.parametrize("yaw", [0.0, 35.0, 100.0])
+def test_pnp_round_trip_on_projected_emitter(catalogue, yaw):
+    model = catalogue["model_1"]
+    T_C_O, uv = project_lamp(model, camera_pose(45), lamp_pose(0.4, 4.0, 2.6, yaw))
+    img = order_like_emitter(uv)
+    assert np.allclose(img, uv)       # a projected emitter is already ordered like one
+    T, rms = solve_emitter_pose(model.emitter_corners, uv, CAM)
+    assert rms < 1e-4
+    assert np.allclose(T[:3, 3], T_C_O[:3, 3], atol=1e-5)
+    assert rotation_angle_deg(T[:3, :3], T_C_O[:3, :3]) < 1e-4
+    dist, roll, tilt = pose_angles(T)
+    assert dist == pytest.approx(np.linalg.norm([0.4, 4.0, 2.6]))
+    assert roll == pytest.approx(0.0, abs=1e-4)
+    assert tilt == pytest.approx(np.degrees(np.arcsin(2.6 / dist)), abs=1e-4)
+
+
+def test_stage_on_rendered_lamp_recovers_pose(catalogue):
+    model = catalogue["model_1"]
+    T_C_O, uv = project_lamp(model, camera_pose(40), lamp_pose(-0.5, 3.5, 2.5, 25))
+    df = detect_candidates(render([uv]), CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    assert list(df.columns) == COLUMNS
+    assert df["blob_id"].nunique() == 1
+    # 2 orderings for each rectangle (model_1, model_2, model_4), 1 for the square
+    assert sorted(df["model_id"].value_counts().to_dict().items()) == [
+        ("model_1", 2), ("model_2", 2), ("model_3", 1), ("model_4", 2)]
+    m1 = df[df["model_id"] == "model_1"]
+    best = m1.loc[m1["reproj_px"].idxmin()]
+    assert best["kept"] and best["reason"] == ""
+    assert not m1.loc[m1["reproj_px"].idxmax(), "kept"]     # the 90°-turned ordering
+    corners = np.asarray(json.loads(best["corners_px"]))
+    assert corner_error_px(corners, uv, [[0, 1, 2, 3], [2, 3, 0, 1]]) < 1.5
+    T = pose_from_row(best)
+    assert np.linalg.norm(T[:3, 3] - T_C_O[:3, 3]) < 0.05 * np.linalg.norm(T_C_O[:3, 3])
+    assert np.degrees(np.arccos(np.clip(T[:3, 2] @ T_C_O[:3, 2], -1, 1))) < 5.0
+    assert (df["hyp_id"] == np.arange(len(df))).all()
+    assert df["t_upper"].iloc[0] >= df["t_lower"].iloc[0]
+    again = detect_candidates(render([uv]), CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    pd.testing.assert_frame_equal(df, again)
+
+
+# ------------------------------------------------------------------ filters
+def kept_reasons(catalogue, T_W_C, T_W_O, params=None, model_id="model_1"):
+    model = catalogue[model_id]
+    _, uv = project_lamp(model, T_W_C, T_W_O)
+    df = detect_candidates(render([uv]), CAM, catalogue, {**DEFAULT_PARAMS, **(params or {})})["candidates"]
+    rows = df[df["model_id"] == model_id]
+    best = rows.loc[rows["reproj_px"].idxmin()]
+    return bool(best["kept"]), best["reason"].split(";"), best
+
+
+def test_roll_filter(catalogue):
+    kept, _, best = kept_reasons(catalogue, camera_pose(40, 10), lamp_pose(0.3, 3, 2.2))
+    assert kept and abs(best["roll_deg"]) == pytest.approx(10, abs=3)
+    kept, reasons, best = kept_reasons(catalogue, camera_pose(40, 35), lamp_pose(0.3, 3, 2.2))
+    assert not kept and reasons == ["roll"] and abs(best["roll_deg"]) == pytest.approx(35, abs=3)
+    # Looking straight up at the lamp, roll is undefined: a rolled camera keeps it.
+    kept, _, best = kept_reasons(catalogue, camera_pose(88, 60), lamp_pose(0, 0.1, 2.5))
+    assert kept
+
+
+def test_tilt_filter(catalogue):
+    # Lamp seen at 30° elevation (well-conditioned blob): kept with tilt ≈ 30°,
+    # rejected once the lower bound is raised above it.
+    T_W_C, T_W_O = camera_pose(30), lamp_pose(0.2, 4.0, 4.0 * np.tan(np.radians(30)))
+    kept, _, best = kept_reasons(catalogue, T_W_C, T_W_O)
+    # A 9 px wide emitter: ±1 px on its width moves the PnP tilt by several degrees.
+    assert kept and best["tilt_deg"] == pytest.approx(30, abs=8)
+    kept, reasons, _ = kept_reasons(catalogue, T_W_C, T_W_O, {"tilt_min_deg": 45.0})
+    assert not kept and reasons == ["tilt"]
+    kept, _, best = kept_reasons(catalogue, camera_pose(80), lamp_pose(0, 0.3, 2.0))
+    assert kept and best["tilt_deg"] > 75
+
+
+def test_distance_filter(catalogue):
+    T_W_C, T_W_O = camera_pose(40), lamp_pose(0, 3.0, 2.5)
+    assert kept_reasons(catalogue, T_W_C, T_W_O)[0]
+    kept, reasons, best = kept_reasons(catalogue, T_W_C, T_W_O, {"distance_max_m": 3.0})
+    assert not kept and reasons == ["distance"] and best["distance_m"] > 3.0
+    kept, reasons, _ = kept_reasons(catalogue, T_W_C, T_W_O, {"distance_min_m": 5.0})
+    assert not kept and reasons == ["distance"]
+
+
+def test_wall_window_and_square_blob_rejected(catalogue):
+    # A square window on a wall straight ahead (vertical plane): no rectangle model fits
+    # it with a small reprojection error; the square model's pose is a vertical plane
+    # facing the camera, i.e. the right tilt but the window is 1 m wide -> reject by reproj?
+    # No: the square fits exactly; it must be rejected by distance/tilt only if implausible.
+    window = np.array([[280, 200], [280, 280], [360, 280], [360, 200]], float)  # screen-aligned square
+    df = detect_candidates(render([window]), CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    rect = df[df["model_id"].isin(["model_1", "model_2", "model_4"])]
+    assert len(rect) == 6 and not rect["kept"].any()
+    assert rect["reason"].str.contains("reproj").all()
+    # A rectangle on a side wall (plane through the camera's x axis direction): |roll| ~ 90°
+    model = catalogue["model_1"]
+    T_C_O = make_pose(Rotation.from_euler("y", -75, degrees=True).as_matrix(), [0.5, -0.3, 3.0])
+    uv = CAM.project(T_C_O, model.emitter_corners)
+    df = detect_candidates(render([uv]), CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    m1 = df[df["model_id"] == "model_1"]
+    best = m1.loc[m1["reproj_px"].idxmin()]
+    assert not best["kept"] and "roll" in best["reason"] and abs(best["roll_deg"]) > 60
+
+
+def test_filter_reasons_lists_every_failure():
+    p = dict(DEFAULT_PARAMS)
+    assert filter_reasons(3.0, 0.0, 45.0, 0.5, 2.0, p) == []
+    assert filter_reasons(3.0, 0.0, 45.0, 0.5, -2.0, p) == ["behind_camera"]
+    assert filter_reasons(30.0, 25.0, 5.0, 9.0, 2.0, p) == ["reproj", "distance", "roll", "tilt"]
+    assert filter_reasons(3.0, 0.0, -30.0, 0.5, 2.0, p) == ["tilt"]      # seen from behind
+    assert filter_reasons(3.0, 170.0, 45.0, 0.5, 2.0, p) == ["roll"]     # a floor reflection
+    assert filter_reasons(3.0, 170.0, 80.0, 0.5, 2.0, p, off_axis=5.0) == []
+
+
+def test_dark_frame_and_tiny_blob(catalogue):
+    img = render([])
+    df = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    assert list(df.columns) == COLUMNS
+    assert not df["kept"].any()
+    img[100:104, 100:104] = 255       # a 4×4 px speck (≈ 6×6 after the box filter)
+    df = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "min_blob_area_px": 100})["candidates"]
+    tiny = df[(df["bbox_x0"] >= 98) & (df["bbox_x1"] <= 106)]
+    assert len(tiny) == 1 and tiny["model_id"].iloc[0] == "" and tiny["reason"].iloc[0] == "area"
+    assert tiny["hyp_id"].iloc[0] == -1

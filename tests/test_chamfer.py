@@ -1,0 +1,185 @@
+"""Tests of lampflow.chamfer: DT3_V / IDT3_V against brute-force evaluations of their definitions."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from lampflow import chamfer as ch
+
+
+def brute_dt3(dt, d):
+    n = dt.shape[0]
+    out = np.empty_like(dt)
+    for i in range(n):
+        cands = [dt[j] + d * min(abs(i - j), n - abs(i - j)) for j in range(n)]
+        out[i] = np.min(cands, axis=0)
+    return out
+
+
+@pytest.mark.parametrize("n,d,seed", [(8, 0.5, 0), (9, 1.7, 1), (60, 0.5, 2), (60, 0.314, 3)])
+def test_dt3_equals_definition(n, d, seed):
+    rng = np.random.default_rng(seed)
+    dt = (rng.random((n, 5, 7)) * 30).astype(np.float32)
+    # sparse small values so that minima travel far, also across the 0 / N-1 wrap
+    dt[rng.random(dt.shape) < 0.9] = 30.0
+    got = ch.orientation_recursion(dt, d)
+    np.testing.assert_allclose(got, brute_dt3(dt, d), atol=1e-4)
+
+
+def test_dt3_wraps_around_orientation():
+    n, d = 60, 0.5
+    dt = np.full((n, 1, 1), 30.0, np.float32)
+    dt[0] = 0.0  # only bin 0 has an edge here
+    got = ch.orientation_recursion(dt, d)[:, 0, 0]
+    assert got[n - 1] == pytest.approx(d)          # one bin away across the wrap
+    assert got[n - 5] == pytest.approx(5 * d)
+    assert got[n // 2] == pytest.approx(min(30.0, n // 2 * d))
+
+
+def _rect_image():
+    img = np.full((120, 160), 30, np.uint8)
+    cv2.rectangle(img, (30, 25), (120, 85), 220, -1)
+    pts = np.array([[130, 20], [155, 60], [140, 110]], np.int32)
+    cv2.fillPoly(img, [pts], 160)
+    return cv2.GaussianBlur(img, (5, 5), 1.0)
+
+
+def test_windowed_dt_equals_full_image_dt_and_exact_edt():
+    img = _rect_image()
+    segs = ch.detect_segments(img)
+    assert len(segs) >= 5
+    n, trunc = 60, 30.0
+    full = ch.distance_transforms(ch.draw_orientation_images(segs, img.shape, n), trunc)
+    wins = ch.edge_windows(segs, img.shape, n, trunc)
+    windowed = ch.windowed_distance_transforms(wins, img.shape, n, trunc)
+    np.testing.assert_allclose(windowed, full, atol=1e-4)
+    # "precise" is the exact Euclidean DT (scipy's EDT as the independent reference)
+    edges = ch.draw_orientation_images(segs, img.shape, n)
+    for i in np.unique(ch.direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]))):
+        ref = np.minimum(ndimage.distance_transform_edt(edges[i] != 0), trunc)
+        np.testing.assert_allclose(full[i], ref, atol=1e-3)
+
+
+def _brute_segment_sum(dt3, seg, b, trunc):
+    """Σ DT3 over bin b's rasterized line through the rounded start, major range (m0, m1]."""
+    n, h, w = dt3.shape
+    th = (b + 0.5) * math.pi / n
+    c, s = math.cos(th), math.sin(th)
+    x_major = abs(c) >= abs(s)
+    slope = s / c if x_major else c / s
+    x0, y0, x1, y1 = seg
+    ma, na, mb = (x0, y0, x1) if x_major else (y0, x0, y1)
+    if mb < ma:
+        ma, na, mb = (x1, y1, x0) if x_major else (y1, x1, y0)
+    m0, n0, m1 = math.floor(ma + 0.5), math.floor(na + 0.5), math.floor(mb + 0.5)
+    off = lambda m: math.floor(slope * m + 0.5)
+    total = 0.0
+    for m in range(m0 + 1, m1 + 1):
+        nn = n0 + off(m) - off(m0)
+        x, y = (m, nn) if x_major else (nn, m)
+        total += dt3[b, y, x] if (0 <= x < w and 0 <= y < h) else trunc
+    return total * math.sqrt(1 + slope * slope), (m1 - m0) * math.sqrt(1 + slope * slope)
+
+
+def test_idt3_lookup_equals_direct_sum_along_rasterized_segment():
+    rng = np.random.default_rng(7)
+    n, h, w, trunc = 60, 40, 50, 30.0
+    dt3 = ch.orientation_recursion((rng.random((n, h, w)) * trunc).astype(np.float32), 0.5)
+    idt3 = ch.integral_images(dt3)
+    origin = (100, 200)  # tensor of an ROI: lookups take frame pixels
+    segs, bins = [], []
+    for k in range(400):
+        p = rng.uniform([-15, -15], [w + 15, h + 15])
+        ang = rng.uniform(-math.pi, math.pi)  # all directions: atan2 < 0 and ≈ ±π wrap to bins 0 / N-1
+        if k % 10 == 0:
+            ang = rng.choice([math.pi - 1e-3, -1e-3, 1e-3, -math.pi + 1e-3])
+        L = rng.uniform(0, 45)
+        q = p + L * np.array([math.cos(ang), math.sin(ang)])
+        segs.append([p[0], p[1], q[0], q[1]])
+    segs = np.array(segs)
+    bins = ch.direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]))
+    assert {0, n - 1} <= set(bins.tolist())
+    costs, lengths = ch.segment_costs((idt3, origin, trunc), segs + [origin[0], origin[1]] * 2)
+    n_partial = 0
+    for k in range(len(segs)):
+        ref, ref_len = _brute_segment_sum(dt3, segs[k], bins[k], trunc)
+        assert costs[k] == pytest.approx(ref, rel=1e-4, abs=1e-2), (k, segs[k], bins[k])
+        assert lengths[k] == pytest.approx(ref_len)
+        inside = (0 <= segs[k, [0, 2]]).all() and (segs[k, [0, 2]] < w).all() \
+            and (0 <= segs[k, [1, 3]]).all() and (segs[k, [1, 3]] < h).all()
+        n_partial += not inside
+    assert n_partial > 50  # the clipping path is exercised
+
+
+def test_idt3_is_cumulative_sum_along_each_bin_direction():
+    rng = np.random.default_rng(3)
+    n, h, w = 12, 9, 11
+    dt3 = (rng.random((n, h, w)) * 30).astype(np.float32)
+    idt3 = ch.integral_images(dt3)
+    x_major, slope, offsets = ch.minor_offsets(n, h, w)
+    for i in range(n):
+        for y in range(h):
+            for x in range(w):
+                # walk back along the line until leaving the tensor
+                total, (mx, mn) = 0.0, ((x, y) if x_major[i] else (y, x))
+                base = mn - offsets[i, mx]
+                for m in range(mx, -1, -1):
+                    nn = base + offsets[i, m]
+                    if not (0 <= nn < (h if x_major[i] else w)):
+                        break
+                    total += dt3[i, nn, m] if x_major[i] else dt3[i, m, nn]
+                assert idt3[i, y, x] == pytest.approx(total, rel=1e-5)
+
+
+def test_segment_cost_separates_true_edge_from_shifted_edge():
+    img = _rect_image()
+    T = ch.build_tensors(img, (10, 5, 150, 115))
+    edge = np.array([[30.0, 25.0, 120.0, 25.0], [120, 25, 120, 85], [120, 85, 30, 85], [30, 85, 30, 25]])
+    c0, l0 = ch.segment_costs(T, edge)
+    c5, l5 = ch.segment_costs(T, edge + [0, 5, 0, 5])
+    on = ch.template_cost(c0, l0, T.truncate_px)
+    off = ch.template_cost(c5, l5, T.truncate_px)
+    assert on < 0.05
+    assert off > 2 * on and off > 0.05
+    # on the edge pixels, an orientation k bins away costs the penalty d·k (until truncation)
+    u, v = np.arange(40, 110, 5.0), np.full(14, 25.0)
+    right = ch.sample_tensor(T.dt3, T.origin, u, v, np.full(14, (0 + 0.5) * np.pi / 60))
+    wrong = ch.sample_tensor(T.dt3, T.origin, u, v, np.full(14, (15 + 0.5) * np.pi / 60))
+    assert right.max() < 1.5
+    assert wrong.min() > 15 * T.penalty_px_per_bin - 1.5
+
+
+def test_smoothing_and_sampling_conventions():
+    rng = np.random.default_rng(5)
+    n = 60
+    dt3 = (rng.random((n, 6, 8)) * 30).astype(np.float32)
+    sm = ch.smooth_orientation(dt3)
+    np.testing.assert_allclose(sm[0], 0.25 * dt3[n - 1] + 0.5 * dt3[0] + 0.25 * dt3[1], rtol=1e-6)
+    origin = (10, 20)
+    centres = (np.arange(n) + 0.5) * np.pi / n
+    # at a pixel and a bin centre: the tensor value; between bins N-1 and 0: linear, cyclic
+    v = ch.sample_tensor(dt3, origin, [13.0], [22.0], [centres[7]])
+    assert v[0] == pytest.approx(dt3[7, 2, 3], rel=1e-5)
+    v = ch.sample_tensor(dt3, origin, [13.0], [22.0], [0.0])  # halfway between centres N-1 and 0
+    assert v[0] == pytest.approx(0.5 * (dt3[n - 1, 2, 3] + dt3[0, 2, 3]), rel=1e-5)
+    v = ch.sample_tensor(dt3, origin, [13.5], [22.0], [centres[7] + np.pi])  # direction mod π
+    assert v[0] == pytest.approx(0.5 * (dt3[7, 2, 3] + dt3[7, 2, 4]), rel=1e-5)
+    assert ch.sample_tensor(dt3, origin, [0.0], [0.0], [0.0])[0] == 30.0  # off the tensor
+    # D2CO normals: the normal of a horizontal edge is vertical → bin of direction 0
+    assert ch.direction_bin(ch.normal_to_direction(np.pi / 2)) == 0
+
+
+def test_build_tensors_roi_is_crop_of_frame_coordinates():
+    img = _rect_image()
+    T = ch.build_tensors(img, (20, 15, 130, 95), penalty_px_per_bin=0.5)
+    assert T.dt3.shape == (60, 80, 110) and T.origin == (20, 15) and T.box == (20, 15, 130, 95)
+    assert T.dt3_smooth.shape == T.dt3.shape and T.idt3.dtype == np.float32
+    assert set(T.timings_ms) == {"edge", "dist", "rec", "integ", "smth", "total"}
+    assert T.nbytes["dt3"] == T.dt3.nbytes
+    # the rectangle's top edge (frame y = 25) is at tensor row 10; bin 0 distance there ≈ 0
+    horiz = ch.direction_bin(0.0)
+    assert T.dt3[horiz, 10, 50 - 20] < 1.5
+    assert T.dt3[horiz, 10 + 20, 50 - 20] > 10
+    assert (T.segments[:, [0, 2]] >= 20).all() and (T.segments[:, [1, 3]] >= 15).all()

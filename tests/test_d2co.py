@@ -1,0 +1,186 @@
+"""Tests of lampflow.d2co: tensor lookup, analytic Jacobians, refinement and score (paper §3.4).
+
+The frames here are drawn with OpenCV from a known pose (a flat luminaire: bright
+emitter inside a darker housing on a grey ceiling, blurred, with sensor noise), so every
+assertion is against exact ground truth; the DT3 tensors come from lampflow.chamfer
+(LSD edges, the project's builder). Rendered-mesh frames are in tests/test_refinement.py.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lampflow import chamfer
+from lampflow.camera import Camera
+from lampflow.d2co import (DistanceTensor, ImageGradient, _project_local, project_edges,
+                           refine_pose, score_points, score_pose)
+from lampflow.transforms import make_pose, rotation_angle_deg
+
+CAM = Camera(K=np.array([[620.0, 0, 400], [0, 620.0, 300], [0, 0, 1]]), width=800, height=600,
+             dist=np.array([-0.05, 0.01, 0.0, 0.0, 0.0]))
+
+
+def rect_edges(length, width, step=0.0015):
+    """Points and unit edge directions along a rectangle's outline (z = 0, frame O)."""
+    c = np.array([[length, width], [-length, width], [-length, -width], [length, -width]]) / 2
+    c = np.c_[c, np.zeros(4)]
+    pts, dirs = [], []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        n = max(int(np.linalg.norm(b - a) / step), 2)
+        s = np.linspace(0, 1, n, endpoint=False)[:, None]
+        pts.append(a + s * (b - a))
+        dirs.append(np.repeat(((b - a) / np.linalg.norm(b - a))[None], n, 0))
+    return np.concatenate(pts), np.concatenate(dirs)
+
+
+def lamp_edges(emitter=(0.58, 0.16), housing=(0.70, 0.26)):
+    pe, de = rect_edges(*emitter)
+    ph, dh = rect_edges(*housing)
+    return np.concatenate([pe, ph]), np.concatenate([de, dh])
+
+
+def draw_frame(T_C_O, emitter=(0.58, 0.16), housing=(0.70, 0.26), seed=0, ss=8):
+    """A greyscale frame of a flat lamp at pose T_C_O (camera with distortion).
+
+    Drawn ``ss``× supersampled and area-averaged down, so polygon edges land where the
+    projection puts them (pixel centres at integer coordinates) to a few hundredths of a px.
+    """
+    big = np.full((CAM.height * ss, CAM.width * ss), 150, np.uint8)
+
+    def poly(size, value):
+        p, _ = rect_edges(*size, step=0.005)
+        uv = (CAM.project(T_C_O, p) + 0.5) * ss - 0.5
+        cv2.fillPoly(big, [np.round(uv * 16).astype(np.int32)], int(value), cv2.LINE_8, 4)
+
+    poly(housing, 60)
+    poly(emitter, 250)
+    img = cv2.resize(big, (CAM.width, CAM.height), interpolation=cv2.INTER_AREA).astype(float)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    noise = np.random.default_rng(seed).normal(0, 2.0, img.shape)
+    return np.clip(img + noise, 0, 255).astype(np.uint8)
+
+
+def true_pose(yaw_deg=25.0, tilt_deg=35.0, t=(0.25, -0.15, 2.6)):
+    # Lamp +z (emission) points back at the camera, i.e. R_C_O ≈ 180° about x, then tilt/yaw.
+    R = (Rotation.from_euler("x", 180 - tilt_deg, degrees=True)
+         * Rotation.from_euler("z", yaw_deg, degrees=True))
+    return make_pose(R, t)
+
+
+def tensor_for(img, T, margin=60):
+    P, D = lamp_edges()
+    uv = CAM.project(T, P)
+    x0, y0 = np.floor(uv.min(0) - margin).astype(int)
+    x1, y1 = np.ceil(uv.max(0) + margin).astype(int)
+    tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+    return tens, DistanceTensor(tens.dt3_smooth, x0=tens.origin[0], y0=tens.origin[1])
+
+
+def perturb(T, rng, rot_deg, trans_m):
+    dR = Rotation.from_rotvec(rng.normal(size=3) * np.radians(rot_deg)).as_matrix()
+    Tp = T.copy()
+    Tp[:3, :3] = dR @ T[:3, :3]
+    Tp[:3, 3] += rng.normal(size=3) * trans_m
+    return Tp
+
+
+def test_sample_matches_chamfer_and_its_slopes_are_derivatives():
+    T = true_pose()
+    img = draw_frame(T)
+    tens, dt = tensor_for(img, T)
+    rng = np.random.default_rng(1)
+    x0, y0, x1, y1 = tens.box
+    u = rng.uniform(x0 - 5, x1 + 5, 2000)
+    v = rng.uniform(y0 - 5, y1 + 5, 2000)
+    th = rng.uniform(-np.pi, np.pi, 2000)
+    val, du, dv, dth = dt.sample(u, v, th)
+    ref = chamfer.sample_tensor(tens.dt3_smooth, tens.origin, u, v, th, tens.truncate_px)
+    np.testing.assert_allclose(val, ref, atol=1e-4)
+    # slopes against central differences, away from the piecewise-linear kinks
+    h = 1e-4
+    ok = ((np.abs(np.mod(u - x0, 1) - 0.5) < 0.4) & (np.abs(np.mod(v - y0, 1) - 0.5) < 0.4)
+          & (np.abs(np.mod(np.mod(th, np.pi) * 60 / np.pi - 0.5, 1) - 0.5) < 0.4))
+    fd_u = (dt.sample(u + h, v, th)[0] - dt.sample(u - h, v, th)[0]) / (2 * h)
+    fd_v = (dt.sample(u, v + h, th)[0] - dt.sample(u, v - h, th)[0]) / (2 * h)
+    fd_t = (dt.sample(u, v, th + h)[0] - dt.sample(u, v, th - h)[0]) / (2 * h)
+    np.testing.assert_allclose(du[ok], fd_u[ok], atol=1e-3)
+    np.testing.assert_allclose(dv[ok], fd_v[ok], atol=1e-3)
+    np.testing.assert_allclose(dth[ok], fd_t[ok], atol=1e-2)
+    assert np.any(np.abs(dth[ok]) > 1)  # the orientation slope is really exercised
+
+
+def test_projection_jacobian_matches_finite_differences():
+    T = true_pose()
+    P, D = lamp_edges()
+    P, D = P[::50], D[::50]
+    Q, Qd = P @ T[:3, :3].T, (P + 0.01 * D) @ T[:3, :3].T
+    x = np.r_[0.01, -0.02, 0.015, T[:3, 3]]
+    uv, th, J_uv, J_th = _project_local(CAM, x[:3], x[3:], Q, Qd)
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = 1e-6
+        uvp, thp, _, _ = _project_local(CAM, (x + e)[:3], (x + e)[3:], Q, Qd, jacobian=False)
+        uvm, thm, _, _ = _project_local(CAM, (x - e)[:3], (x - e)[3:], Q, Qd, jacobian=False)
+        np.testing.assert_allclose(J_uv[:, :, k], (uvp - uvm) / 2e-6, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(J_th[:, k], np.angle(np.exp(1j * (thp - thm))) / 2e-6,
+                                   rtol=1e-3, atol=1e-4)
+    # the projected edge direction agrees with the image of the edge itself
+    uv2 = CAM.project(T, P + 0.002 * D)
+    uv1, th1 = project_edges(CAM, T[:3, :3], T[:3, 3], P, D)
+    d = uv2 - uv1
+    np.testing.assert_allclose(np.cos(th1 - np.arctan2(d[:, 1], d[:, 0])), 1, atol=1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_refinement_converges_back_from_perturbed_pose(seed):
+    T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+    img = draw_frame(T, seed=seed)
+    _, dt = tensor_for(img, T)
+    P, D = lamp_edges()
+    rng = np.random.default_rng(100 + seed)
+    n_ok = 0
+    for _ in range(4):
+        T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
+        res = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=50)
+        e_t = np.linalg.norm(res.T_C_O[:3, 3] - T[:3, 3])
+        e_r = min(rotation_angle_deg(res.T_C_O[:3, :3], T[:3, :3] @ S)
+                  for S in (np.eye(3), np.diag([-1.0, -1, 1])))
+        assert res.iterations <= 50
+        # a flat lamp's depth is weakly observable (DT3 is flat to ~1 % in scale): 2 cm
+        if e_t < 0.02 and e_r < 1.0:
+            n_ok += 1
+    assert n_ok >= 3
+
+
+def test_score_true_pose_beats_wrong_model_and_wrong_pose():
+    T = true_pose()
+    img = draw_frame(T)
+    grad = ImageGradient.from_image(img)
+    _, dt = tensor_for(img, T)
+    P, D = lamp_edges()
+    s_true = score_pose(grad, CAM, T, P, D)
+    assert s_true > 0.85
+    # a pose 1.5 cm off scores clearly lower
+    T_off = T.copy()
+    T_off[:3, 3] += [0.015, 0.0, 0.0]
+    assert score_pose(grad, CAM, T_off, P, D) < s_true - 0.2
+    # a wrong model (twice as long), refined from the true pose, stays below the true one
+    Pw, Dw = lamp_edges(emitter=(1.16, 0.16), housing=(1.20, 0.20))
+    res = refine_pose(dt, CAM, T, lambda _T: (0, Pw, Dw))
+    assert score_pose(grad, CAM, res.T_C_O, Pw, Dw) < s_true - 0.2
+
+
+def test_score_rules_offimage_and_flat_regions():
+    img = np.full((100, 120), 128, np.uint8)
+    img[:, 60:] = 200  # one vertical edge at u ≈ 59.5
+    grad = ImageGradient.from_image(img)
+    uv = np.array([[59.5, 50], [10, 50], [-5, 50], [59.5, 500], [59.5, 20]])
+    th = np.array([np.pi / 2, np.pi / 2, 0, 0, 0.0])  # vertical, vertical, -, -, horizontal
+    s = score_points(grad, uv, th, grad_threshold=0.02, offimage_score=0.6)
+    assert s[0] == pytest.approx(1.0, abs=1e-6)  # edge along the image edge
+    assert s[1] == 0.0  # flat region: no gradient
+    assert s[2] == 0.6 and s[3] == 0.6  # off-image
+    assert s[4] == pytest.approx(0.0, abs=1e-6)  # orthogonal direction

@@ -1,0 +1,201 @@
+"""Engine: caching, invalidation, resume after SIGKILL, schedulers, concurrency, bad input."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import TOY_PIPELINE, make_tiny_survey
+from lampflow.cache import Cache
+
+PY = sys.executable
+
+
+def lampflow(*args, pipeline=TOY_PIPELINE, env=None, check=True, timeout=300):
+    cmd = [PY, "-m", "lampflow.cli", "--pipeline", str(pipeline), *map(str, args)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=timeout)
+    if check and res.returncode != 0:
+        raise AssertionError(f"{cmd} -> {res.returncode}\n{res.stdout}\n{res.stderr}")
+    return res
+
+
+def entries(cache_dir: Path) -> dict[tuple[str, str], dict]:
+    """Committed entries -> their metadata records."""
+    return {(s, k): json.loads((d / "meta.json").read_text()) for s, k, d in Cache(cache_dir).entries()}
+
+
+def artifact_bytes(cache_dir: Path, reports: Path) -> dict[str, bytes]:
+    """Every output file of every entry (not the metadata records) plus the published reports."""
+    out = {}
+    for s, k, d in Cache(cache_dir).entries():
+        for p in sorted(d.rglob("*")):
+            if p.is_file() and p.name != "meta.json":
+                out[f"{s}/{k}/{p.relative_to(d)}"] = p.read_bytes()
+    for p in sorted(reports.rglob("*")):
+        if p.is_file():
+            out[f"reports/{p.relative_to(reports)}"] = p.read_bytes()
+    return out
+
+
+def run_ids(cache_dir: Path) -> dict[tuple[str, str], str]:
+    return {k: m["run_id"] for k, m in entries(cache_dir).items()}
+
+
+def set_params(survey: Path, params: str) -> None:
+    text = survey.read_text().split("params:")[0]
+    survey.write_text(text + params)
+
+
+def test_rerun_and_parameter_invalidation(tiny_survey):
+    cache = tiny_survey.parent / "cache"
+    lampflow("run", tiny_survey, "--scheduler", "sync")
+    first = run_ids(cache)
+    assert {s for s, _ in first} == {"frames", "brightness", "histogram", "summary"}
+    assert len([1 for s, _ in first if s == "brightness"]) == 5      # 40 frames / batches of 8
+
+    lampflow("run", tiny_survey, "--scheduler", "sync")           # nothing changed: nothing recomputed
+    assert run_ids(cache) == first
+
+    set_params(tiny_survey, "params: {histogram: {bins: 8}}\n")   # only histogram declares bins
+    lampflow("run", tiny_survey, "--scheduler", "sync")
+    second = run_ids(cache)
+    new = {k for k in second if k not in first}
+    assert {s for s, _ in new} == {"histogram"} and len(new) == 5
+
+    set_params(tiny_survey, "params: {histogram: {bins: 8}, brightness: {gain: 2.0}}\n")
+    lampflow("run", tiny_survey, "--scheduler", "sync")
+    third = run_ids(cache)
+    new = {k for k in third if k not in second}
+    # brightness declares gain; histogram and summary read brightness; frames does not
+    assert {s for s, _ in new} == {"brightness", "histogram", "summary"}
+    summary = json.loads((tiny_survey.parent / "reports" / "summary.json").read_text())
+    assert summary["rows"] == 40
+
+
+def test_code_change_invalidates_that_stage(tmp_path):
+    fixture = tmp_path / "fixture"
+    shutil.copytree(TOY_PIPELINE.parent, fixture, ignore=shutil.ignore_patterns("__pycache__"))
+    survey = make_tiny_survey(tmp_path / "s")
+    pipe = fixture / "pipeline.yaml"
+    lampflow("run", survey, "--scheduler", "sync", pipeline=pipe)
+    before = run_ids(survey.parent / "cache")
+    with open(fixture / "toy_hist.py", "a") as fh:
+        fh.write("\n# an edit that changes the file's bytes\n")
+    lampflow("run", survey, "--scheduler", "sync", pipeline=pipe)
+    after = run_ids(survey.parent / "cache")
+    new = {k for k in after if k not in before}
+    assert {s for s, _ in new} == {"histogram"}
+
+
+def test_status_json_and_clean(tiny_survey):
+    lampflow("run", tiny_survey, "--scheduler", "sync", "--until", "brightness")
+    st = json.loads(lampflow("status", tiny_survey, "--json").stdout)
+    assert st["stages"]["brightness"] == {**st["stages"]["brightness"], "done": 5, "expected": 5}
+    assert st["stages"]["summary"]["done"] == 0 and st["stages"]["summary"]["expected"] == 1
+    assert st["frames"]["total"] == 40 and st["frames"]["skipped"] == 0
+    lampflow("clean", tiny_survey, "--stage", "brightness")
+    st = json.loads(lampflow("status", tiny_survey, "--json").stdout)
+    assert st["stages"]["brightness"]["done"] == 0 and st["stages"]["frames"]["done"] == 5
+
+
+def test_report_recomputes_nothing(tiny_survey):
+    cache = tiny_survey.parent / "cache"
+    lampflow("run", tiny_survey, "--scheduler", "sync")
+    before = run_ids(cache)
+    shutil.rmtree(tiny_survey.parent / "reports")
+    lampflow("report", tiny_survey)
+    assert run_ids(cache) == before
+    assert (tiny_survey.parent / "reports" / "summary.json").is_file()
+
+
+@pytest.mark.parametrize("delays", [(0.8, 2.0, 3.5)])
+def test_sigkill_resume_is_byte_identical(tmp_path, delays):
+    """Kill a run with SIGKILL at several moments; each resume ends identical to a clean run."""
+    ref = make_tiny_survey(tmp_path / "ref", extra="params: {brightness: {sleep_s: 0.04}, summary: {sleep_s: 0.3}}\n")
+    lampflow("run", ref, "--scheduler", "sync")
+    reference = artifact_bytes(ref.parent / "cache", ref.parent / "reports")
+    for i, delay in enumerate(delays):
+        s = make_tiny_survey(tmp_path / f"k{i}", extra="params: {brightness: {sleep_s: 0.04}, summary: {sleep_s: 0.3}}\n")
+        cache = s.parent / "cache"
+        proc = subprocess.Popen([PY, "-m", "lampflow.cli", "--pipeline", str(TOY_PIPELINE), "run", str(s),
+                                 "--scheduler", "sync", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        killed = entries(cache) if cache.exists() else {}
+        killed_meta = {k: (cache / "objects" / k[0] / k[1] / "meta.json").read_bytes() for k in killed}
+        lampflow("run", s, "--scheduler", "sync")
+        final = entries(cache)
+        assert not (cache / "tmp").exists() or not any((cache / "tmp").iterdir())
+        # what was committed before the kill is untouched; only the rest was computed by the resume
+        for k, raw in killed_meta.items():
+            assert (cache / "objects" / k[0] / k[1] / "meta.json").read_bytes() == raw
+        resumed = {m["run_id"] for k, m in final.items() if k not in killed}
+        assert len(resumed) <= 1
+        assert len(final) == len(entries(ref.parent / "cache"))
+        assert artifact_bytes(cache, s.parent / "reports") == reference
+    # the delays must have hit different moments (else the test proves little)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_schedulers_give_identical_artifacts(tmp_path):
+    results = {}
+    port = _free_port()
+    bindir = Path(PY).parent
+    sched = subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([str(bindir / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "2",
+                               "--nthreads", "1", "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        for name, args in [("sync", ["--scheduler", "sync"]),
+                           ("processes", ["--scheduler", "processes", "--workers", "2"]),
+                           ("local", ["--scheduler", "local", "--workers", "2"]),
+                           ("address", ["--scheduler", f"tcp://127.0.0.1:{port}"])]:
+            s = make_tiny_survey(tmp_path / name)
+            lampflow("run", s, *args, timeout=240)
+            results[name] = artifact_bytes(s.parent / "cache", s.parent / "reports")
+            if name == "address":   # the work really ran on the external workers
+                pids = {m["pid"] for m in entries(s.parent / "cache").values()}
+                assert pids and os.getpid() not in pids
+    finally:
+        worker.terminate()
+        sched.terminate()
+        worker.wait(30)
+        sched.wait(30)
+    ref = results["sync"]
+    assert len(ref) > 10
+    for name, got in results.items():
+        assert got == ref, name
+
+
+def test_two_concurrent_runs_share_one_cache(tmp_path):
+    s = make_tiny_survey(tmp_path / "c", extra="params: {brightness: {sleep_s: 0.03}}\n")
+    log = tmp_path / "computed.log"
+    env = {"LAMPFLOW_TOY_LOG": str(log)}
+    cmd = [PY, "-m", "lampflow.cli", "--pipeline", str(TOY_PIPELINE), "run", str(s), "--scheduler", "threads",
+           "--workers", "2", "--quiet"]
+    procs = [subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for _ in range(2)]
+    for p in procs:
+        out, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err
+    lines = log.read_text().split()
+    assert len(lines) == 40        # every frame's brightness computed exactly once across both runs
+    cache = s.parent / "cache"
+    ref = make_tiny_survey(tmp_path / "r", extra="params: {brightness: {sleep_s: 0.03}}\n")
+    lampflow("run", ref, "--scheduler", "sync")
+    assert artifact_bytes(cache, s.parent / "reports") == artifact_bytes(ref.parent / "cache", ref.parent / "reports")

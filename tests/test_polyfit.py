@@ -1,0 +1,103 @@
+"""Algorithm 1 "Fit polygon" (paper §3.2.2) on known polygons."""
+import cv2
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from lampflow.polyfit import _outer_scores, convex_hull, fit_polygon, signed_area
+
+
+def rasterized_rectangle(center, size, angle_deg, shape=(300, 400)):
+    """Boundary points of a filled rotated rectangle drawn into a binary image, and its true corners."""
+    box = cv2.boxPoints((center, size, angle_deg))
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(box * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return contours[0].reshape(-1, 2).astype(float), box.astype(float)
+
+
+def corner_dists(fitted, truth):
+    return np.array([np.min(np.linalg.norm(fitted - c, axis=1)) for c in truth])
+
+
+@pytest.mark.parametrize("variant", ["combined", "outer"])
+@pytest.mark.parametrize("angle", [0.0, 17.0, 62.0])
+def test_noisy_rectangle_gives_its_four_corners(variant, angle):
+    rng = np.random.default_rng(3)
+    pts, truth = rasterized_rectangle((200, 150), (180, 40), angle)
+    pts = pts + rng.normal(0, 0.4, pts.shape)
+    fitted = fit_polygon(pts, 4, variant)
+    assert fitted.shape == (4, 2)
+    # Contour points are boundary pixel centres (≤ ~1 px inside the edge) plus 0.4 px noise.
+    assert corner_dists(fitted, truth).max() < 2.5
+    assert signed_area(fitted) > 0
+
+
+@pytest.mark.parametrize("variant", ["combined", "inner", "outer"])
+@pytest.mark.parametrize("angle", [0.0, 17.0, 62.0])
+def test_rasterized_rectangle_gives_its_four_corners(variant, angle):
+    # Inner-only is not asserted on noisy points: there it can slice off a sharp
+    # corner as a thin low-area sliver (measured: up to 17 px along the long side),
+    # which is why the paper combines both scores.
+    pts, truth = rasterized_rectangle((200, 150), (180, 40), angle)
+    assert corner_dists(fit_polygon(pts, 4, variant), truth).max() < 1.5
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_inner_and_outer_bound_the_hull(seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(0, 1, (200, 2)) * [40, 12] + [100, 100]
+    hull = Polygon(convex_hull(pts))
+    inner = Polygon(fit_polygon(pts, 4, "inner"))
+    outer = Polygon(fit_polygon(pts, 4, "outer"))
+    combined = Polygon(fit_polygon(pts, 4, "combined"))
+    assert inner.area < hull.area < outer.area
+    assert hull.buffer(1e-6).contains(inner)
+    assert outer.buffer(1e-6).contains(hull)
+    for poly in (inner, outer, combined):
+        assert poly.is_valid and len(poly.exterior.coords) == 5
+    # The combined choice is neither strictly inner nor outer but stays close to the hull.
+    assert abs(combined.area - hull.area) <= max(hull.area - inner.area, outer.area - hull.area)
+
+
+def test_inner_removes_the_least_area_vertex():
+    # A square with one vertex barely pushed out: inner removal must drop exactly that vertex.
+    pts = np.array([[0, 0], [10, 0], [10, 10], [5, 10.2], [0, 10]], float)
+    out = fit_polygon(pts, 4, "inner")
+    assert sorted(map(tuple, out.tolist())) == [(0, 0), (0, 10), (10, 0), (10, 10)]
+
+
+def test_outer_extends_neighbouring_edges_to_their_intersection():
+    # Square with a cut corner: the outer move restores the corner at (10, 10).
+    pts = np.array([[0, 0], [10, 0], [10, 9], [9, 10], [0, 10]], float)
+    out = fit_polygon(pts, 4, "outer")
+    assert np.min(np.linalg.norm(out - [10, 10], axis=1)) < 1e-9
+    assert Polygon(out).area == pytest.approx(100.0)
+    # combined: the outer triangle (0.5) and inner triangle (0.5) tie; either is a valid 4-gon
+    assert len(fit_polygon(pts, 4, "combined")) == 4
+
+
+def test_outer_guard_parallel_and_diverging_lines():
+    rect = np.array([[0, 0], [4, 0], [4, 1], [0, 1]], float)
+    score, _ = _outer_scores(rect)
+    assert np.all(np.isinf(score))     # each edge's neighbours are parallel
+    tri = np.array([[0, 0], [4, 0], [2, 3]], float)
+    score, _ = _outer_scores(tri)
+    assert np.all(np.isinf(score))     # neighbours of each triangle edge meet behind it
+    pent = np.array([[np.cos(a), np.sin(a)] for a in np.linspace(0, 2 * np.pi, 6)[:-1]])
+    score, apex = _outer_scores(pent)
+    assert np.all(np.isfinite(score))
+    assert np.all(np.linalg.norm(apex, axis=1) > 1.0)   # apexes lie outside the pentagon
+
+
+def test_circle_as_many_sided_polygon_and_small_hulls():
+    a = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    circle = np.c_[50 + 30 * np.cos(a), 60 + 30 * np.sin(a)]
+    fitted = fit_polygon(circle, 16)
+    assert len(fitted) == 16
+    assert np.allclose(np.linalg.norm(fitted - [50, 60], axis=1), 30, atol=1.5)   # circumscribed 16-gon: r/cos(π/16) = 30.6
+    assert Polygon(fitted).area == pytest.approx(np.pi * 30 ** 2, rel=0.03)
+    tri = np.array([[0, 0], [3, 0], [1, 2], [1, 0.5]], float)
+    assert len(fit_polygon(tri, 4)) == 3      # the hull has fewer vertices than k: returned as is
+    with pytest.raises(ValueError):
+        fit_polygon(circle, 2)

@@ -1,0 +1,200 @@
+"""Tests of the ``refinement`` stage on rendered frames of the shipped catalogue meshes (paper §3.4).
+
+A frame is rendered with lampflow.render (pyrender, headless) from the catalogue mesh of
+a lamp at a known pose ``T_C_O`` under a grey ceiling, faces flat-shaded by their normal
+(so the mesh's real 3D edges — housing, frame, louvres, wires — show) and the emitter
+white. Templates come from the templates stage's own builder (a few views around the
+test's line of sight, to keep the test fast), tensors from lampflow.chamfer, and the
+selection table is what the selection stage would hand over, with coarse poses
+perturbed from the truth. model_1 and model_4 share exactly the same emitter, so only
+the frame and louvres tell them apart: the hardest identification in the catalogue.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from lampflow import chamfer  # noqa: E402
+from lampflow import render as rendering  # noqa: E402
+from lampflow.artifacts import ArrayTree  # noqa: E402
+from lampflow.camera import Camera  # noqa: E402
+from lampflow.catalogue import load_catalogue  # noqa: E402
+from lampflow.d2co import ImageGradient, score_pose  # noqa: E402
+from lampflow.stages.refinement import DETECTION_COLUMNS, refine_detections  # noqa: E402
+from lampflow.stages.templates import (DEFAULT_PARAMS, model_templates,  # noqa: E402
+                                       render_camera_for)
+from lampflow.templatedb import camera_dir_O, nearest_views, view_slice  # noqa: E402
+from lampflow.transforms import invert, make_pose, pose_to_row, rotation_angle_deg  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CAM = Camera(K=np.array([[700.0, 0, 400], [0, 700.0, 300], [0, 0, 1]]), width=800, height=600)
+PARAMS = {"max_iterations": 50, "huber_delta": 1.0, "score_threshold": 0.6,
+          "grad_threshold": 0.02, "offimage_score": 0.6, "runner_up_margin": 0.05,
+          "reselect_every": 10, "max_points": 300, "min_depth_m": 0.1, "tensor": "dt3_smooth"}
+MODELS = ("model_1", "model_4")
+
+
+def lamp_pose(yaw_deg, tilt_deg, t):
+    """T_C_O of a ceiling lamp seen from below: O's +z (emission) towards the camera."""
+    R = (Rotation.from_euler("x", 180 - tilt_deg, degrees=True)
+         * Rotation.from_euler("z", yaw_deg, degrees=True))
+    return make_pose(R, t)
+
+
+def render_lamp(model, T_C_O, seed=0):
+    import pyrender
+    import trimesh
+    mesh = model.mesh.copy()
+    n, c = mesh.face_normals, mesh.triangles_center
+    shade = 0.45 + 0.25 * np.clip(n[:, 2], 0, 1) + 0.2 * n[:, 0] + 0.1 * n[:, 1]
+    grey = np.clip(shade * 255, 0, 255)
+    e = np.asarray(model.emitter_corners)
+    emitter = ((np.abs(c[:, 2]) < 1e-3) & (np.abs(n[:, 2]) > 0.9)
+               & (np.abs(c[:, 0]) < np.abs(e[:, 0]).max()) & (np.abs(c[:, 1]) < np.abs(e[:, 1]).max()))
+    grey[emitter] = 255
+    mesh.visual = trimesh.visual.ColorVisuals(
+        mesh, face_colors=np.c_[grey, grey, grey, np.full(len(grey), 255)].astype(np.uint8))
+    zc = mesh.bounds[0, 2] - 0.05
+    ceiling = trimesh.Trimesh(vertices=[[-4, -4, zc], [4, -4, zc], [4, 4, zc], [-4, 4, zc]],
+                              faces=[[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]])
+    ceiling.visual = trimesh.visual.ColorVisuals(
+        ceiling, face_colors=np.tile([125, 125, 125, 255], (4, 1)).astype(np.uint8))
+    scene = pyrender.Scene(ambient_light=np.ones(3))
+    scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
+    scene.add(pyrender.Mesh.from_trimesh(ceiling, smooth=False))
+    color, _ = rendering.render(scene, CAM, invert(T_C_O), flags=pyrender.RenderFlags.FLAT)
+    img = color[..., 0].astype(float)
+    img += np.random.default_rng(seed).normal(0, 1.5, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def catalogue():
+    cat = load_catalogue(os.path.join(ROOT, "catalogue", "lamps.yaml"))
+    return cat[0] if isinstance(cat, tuple) else cat
+
+
+def templates_near(catalogue, T_list):
+    """A template DB (templates-stage layout) with views around the given poses' lines of sight."""
+    p = dict(DEFAULT_PARAMS)
+    radius = max(float(np.linalg.norm(m.mesh.vertices, axis=1).max()) for m in catalogue)
+    rcam = render_camera_for(radius, p["nominal_distance_m"], 512)
+    dirs = []
+    for T in T_list:
+        d = camera_dir_O(T)
+        a = np.cross(d, [1.0, 0, 0])
+        a /= np.linalg.norm(a)
+        dirs.append(d)
+        for k in range(3):  # three views 6° away
+            ax = Rotation.from_rotvec(d * (2 * np.pi * k / 3)).apply(a)
+            dirs.append(Rotation.from_rotvec(ax * np.radians(6)).apply(d))
+    dirs = np.asarray(dirs)
+    db = ArrayTree()
+    for m in MODELS:
+        arrays = model_templates(catalogue.models[m].mesh, dirs, rcam, p["nominal_distance_m"], p)
+        for k, v in arrays.items():
+            db[f"models/{m}/{k}"] = v
+    return db
+
+
+def perturb(T, rng, rot_deg=1.5, trans_m=0.015):
+    Tp = T.copy()
+    Tp[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(rot_deg)).as_matrix() @ T[:3, :3]
+    Tp[:3, 3] += rng.normal(size=3) * trans_m
+    return Tp
+
+
+def frame_inputs(model, T, db, rng, seed):
+    img = render_lamp(model, T, seed)
+    uv = CAM.project(T, np.asarray(db[f"models/{model.id}/bbox_extent_O"], float))
+    x0, y0 = np.floor(uv.min(0) - 30).astype(int)
+    x1, y1 = np.ceil(uv.max(0) + 30).astype(int)
+    tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+    tensors = ArrayTree({"roi_0/dt3_smooth": tens.dt3_smooth})
+    x0, y0, x1, y1 = tens.box
+    rois = pd.DataFrame([{"roi_id": 0, "x0": x0, "y0": y0, "x1": x1, "y1": y1,
+                          "blob_ids": json.dumps([0])}])
+    rows = []
+    for rank, m in enumerate([model.id] + [m for m in MODELS if m != model.id]):
+        rows.append({"blob_id": 0, "model_id": m, "hyp_id": rank, "view_id": 0,
+                     "cost": 0.10 + 0.01 * rank, "du_px": 0.0, "dv_px": 0.0,
+                     **pose_to_row(perturb(T, rng)), "rank": rank, "chosen": rank == 0})
+    return img, tensors, rois, pd.DataFrame(rows)
+
+
+CASES = [("model_1", 20.0, 45.0, (0.3, -0.2, 3.0), 0), ("model_4", -35.0, 60.0, (-0.2, 0.1, 2.5), 1),
+         ("model_4", 70.0, 35.0, (0.1, 0.3, 3.5), 2)]
+
+
+@pytest.fixture(scope="module")
+def db(catalogue):
+    return templates_near(catalogue, [lamp_pose(y, a, t) for _, y, a, t, _ in CASES])
+
+
+@pytest.mark.parametrize("model_id,yaw,tilt,t,seed", CASES)
+def test_refinement_converges_back_and_identifies(catalogue, db, model_id, yaw, tilt, t, seed):
+    T = lamp_pose(yaw, tilt, t)
+    rng = np.random.default_rng(seed)
+    img, tensors, rois, selection = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+    # the FDCM choice is deliberately *wrong* half the time: refinement + score must fix it
+    if seed % 2 == 1:
+        selection["rank"] = selection["rank"].max() - selection["rank"]
+        selection["chosen"] = selection["rank"] == 0
+    out = refine_detections(img, CAM, selection, tensors, rois, db, catalogue, params=PARAMS)
+    det = out["detections"]
+    assert list(det.columns) == DETECTION_COLUMNS
+    assert len(det) == 1
+    d = det.iloc[0]
+    scores = json.loads(d["scores"])
+    assert set(scores) == set(MODELS)  # both within the runner-up margin → both refined
+    assert d["model_id"] == model_id
+    assert d["accepted"] and d["reason"] == ""
+    assert scores[model_id] > max(v for m, v in scores.items() if m != model_id)
+    T_ref = np.eye(4)
+    T_ref[:3, :3] = Rotation.from_quat(d[["qx", "qy", "qz", "qw"]].to_numpy(float)).as_matrix()
+    T_ref[:3, 3] = d[["tx", "ty", "tz"]].to_numpy(float)
+    e_t = np.linalg.norm(T_ref[:3, 3] - T[:3, 3])
+    # the emitter is a rectangle: the 180° turn about z is the same physical pose
+    e_r = min(rotation_angle_deg(T_ref[:3, :3], T[:3, :3] @ S) for S in (np.eye(3), np.diag([-1.0, -1, 1])))
+    assert e_t < 0.02, e_t
+    assert e_r < 1.0, e_r
+    assert 0 < d["iterations"] <= PARAMS["max_iterations"] * len(MODELS)
+    assert d["distance_m"] == pytest.approx(np.linalg.norm(t), abs=0.03)
+    assert d["elevation_deg"] == pytest.approx(90 - np.degrees(np.arccos(abs(camera_dir_O(T)[2]))), abs=1.5)
+
+
+def test_true_pose_scores_above_wrong_models_best_pose(catalogue, db):
+    model_id, yaw, tilt, t, seed = CASES[1]
+    T = lamp_pose(yaw, tilt, t)
+    img = render_lamp(catalogue.models[model_id], T, seed)
+    grad = ImageGradient.from_image(img)
+
+    def score(m, pose):
+        v = int(nearest_views(db.subtree(f"models/{m}"), pose)[0][0])
+        pts, dirs = view_slice(db.subtree(f"models/{m}"), v)
+        return score_pose(grad, CAM, pose, np.asarray(pts, float), np.asarray(dirs, float))
+
+    s_true = score(model_id, T)
+    # the wrong model's best pose: refined by the stage from the truth itself
+    rng = np.random.default_rng(5)
+    _, tensors, rois, selection = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+    wrong = selection[selection["model_id"] != model_id].copy()
+    wrong[["tx", "ty", "tz", "qx", "qy", "qz", "qw"]] = list(pose_to_row(T).values())
+    wrong["rank"], wrong["chosen"] = 0, True
+    det = refine_detections(img, CAM, wrong, tensors, rois, db, catalogue, params=PARAMS)["detections"]
+    assert s_true > 0.8
+    assert s_true > det["score"].iloc[0] + 0.05
+
+
+def test_empty_selection_gives_empty_typed_table(catalogue, db):
+    out = refine_detections(np.zeros((10, 10), np.uint8), CAM, pd.DataFrame(), ArrayTree(),
+                            pd.DataFrame(), db, catalogue, params=PARAMS)["detections"]
+    assert list(out.columns) == DETECTION_COLUMNS and len(out) == 0
+    assert out["accepted"].dtype == bool
