@@ -206,7 +206,7 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
         digests["frame_samples"] = digest_json([digests["frame_index"], digests["frame"], FRAME_SAMPLES_COUNT])
 
     for sname in pipeline.stages:
-        if sname not in wanted:
+        if sname not in wanted or pipeline.stages[sname].volatile:
             continue
         st = pipeline.stages[sname]
         code = pipeline.code_digest(sname)
@@ -295,7 +295,7 @@ def _versions() -> dict[str, str]:
 
 
 def _source_value(ctx: Context, pipeline: Pipeline, name: str):
-    digest = ctx.source_digests[name]
+    digest = ctx.source_digests.get(name, "")
     if name == "camera":
         return ctx.camera
     if name == "extrinsic":
@@ -307,6 +307,8 @@ def _source_value(ctx: Context, pipeline: Pipeline, name: str):
         return _memo(f"frame_index:{digest}", lambda: frame_index(ctx))
     if name == "frame_samples":
         return _memo(f"frame_samples:{digest}", lambda: _frame_samples(ctx))
+    if name == "run_records":
+        return run_records(ctx)
     if digest == "absent":
         return None
     return _memo(f"source:{name}:{digest}", lambda: _load_source(pipeline, name, ctx.source_paths[name])[0])
@@ -688,7 +690,12 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
             continue
         for o in st.publish:
             items.append((output_path(cache.entry_dir(sname, t.key), o, st.outputs[o]), st.outputs[o]))
-    if not items:
+    volatile = {}
+    for sname, st in pipeline.stages.items():
+        if st.volatile and st.publish and (set(pipeline.ancestors(sname)) <= set(plan.stages)):
+            if all(cache.has(t.stage, t.key) for u in pipeline.ancestors(sname) for t in plan.stage_tasks(u)):
+                volatile[sname] = _compute_volatile(plan, st)
+    if not items and not volatile:
         return []
     reports_dir = Path(reports_dir).resolve()
     reports_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -702,6 +709,18 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
             shutil.copytree(src, tmp / src.name)
         else:
             shutil.copy2(src, tmp / src.name)
+    for sname, outputs in volatile.items():
+        st = pipeline.stages[sname]
+        for o in st.publish:
+            scratch = tmp / f".{sname}-{o}"
+            scratch.mkdir()
+            write_output(scratch, o, st.outputs[o], outputs[o])
+            src = output_path(scratch, o, st.outputs[o])
+            if st.outputs[o] == "files":
+                shutil.copytree(src, tmp, dirs_exist_ok=True)
+            else:
+                shutil.copy2(src, tmp / src.name)
+            shutil.rmtree(scratch)
     old = reports_dir.with_name(f".{reports_dir.name}.old-{os.getpid()}")
     if reports_dir.exists():
         os.replace(reports_dir, old)
@@ -734,3 +753,46 @@ def status(plan: Plan) -> dict:
                          "skipped": int(len(skipped)),
                          "skipped_by_reason": {str(k): int(v) for k, v in skipped.reason.value_counts().items()}}
     return out
+
+
+def run_records(ctx: Context) -> dict[str, Any]:
+    """The cache's metadata records of this plan's entries, for timing and memory reports.
+
+    ``entries``: one row per committed entry (stage, batch, seconds, peak_rss_bytes,
+    n_frames, bytes, run_id, host); ``frames``: per-frame stage time (stage, frame_id,
+    seconds); ``cache_bytes``: size of the whole cache directory.
+    """
+    plan = _current_plan.get(ctx.run_id)
+    cache = Cache(ctx.cache_root)
+    rows, frames = [], []
+    for t in (plan.tasks.values() if plan else []):
+        if not cache.has(t.stage, t.key):
+            continue
+        d = cache.entry_dir(t.stage, t.key)
+        m = cache.meta(t.stage, t.key)
+        size = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
+        rows.append({"stage": t.stage, "batch": -1 if t.batch is None else t.batch, "key": t.key,
+                     "seconds": m["seconds"], "peak_rss_bytes": m["peak_rss_bytes"],
+                     "n_frames": int(m.get("n_frames") or 0), "bytes": size, "run_id": m["run_id"],
+                     "host": m["host"], "started": m["started"]})
+        for fid, sec in (m.get("frame_seconds") or {}).items():
+            frames.append({"stage": t.stage, "frame_id": int(fid), "seconds": float(sec)})
+    total = sum(p.stat().st_size for p in cache.root.rglob("*") if p.is_file()) if cache.root.exists() else 0
+    return {"entries": pd.DataFrame(rows, columns=["stage", "batch", "key", "seconds", "peak_rss_bytes", "n_frames",
+                                                   "bytes", "run_id", "host", "started"]),
+            "frames": pd.DataFrame(frames, columns=["stage", "frame_id", "seconds"]), "cache_bytes": total}
+
+
+_current_plan: dict[str, Plan] = {}
+
+
+def _compute_volatile(plan: Plan, stage: StageSpec) -> dict:
+    """Run a volatile stage in this process from cached inputs (never cached itself)."""
+    _current_plan[plan.ctx.run_id] = plan
+    task = Task(stage.name, stage.name, "volatile", None, None, {}, [])
+    for iname, ref in stage.inputs.items():
+        if ref.kind == "stage":
+            up = _pipeline(plan.ctx.pipeline_path).stages[ref.name]
+            task.inputs[iname] = (plan.tasks[ref.name].key if not up.per_frame else "")
+    outputs, _, _ = _compute_stage(plan.ctx, task)
+    return outputs

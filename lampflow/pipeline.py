@@ -23,11 +23,11 @@ import yaml
 from .errors import PipelineError
 
 #: sources the engine provides itself (it schedules over frames, so it knows them)
-BUILTIN_SOURCES = ("frame", "camera", "extrinsic", "frame_poses", "frame_index", "frame_samples")
+BUILTIN_SOURCES = ("frame", "camera", "extrinsic", "frame_poses", "frame_index", "frame_samples", "run_records")
 PER_FRAME_SOURCES = ("frame",)
 FORMATS = ("parquet", "zarr", "xml", "files", "json")
 GRANULARITIES = ("global", "per_frame")
-STAGE_KEYS = {"function", "granularity", "inputs", "outputs", "params", "code", "publish", "doc"}
+STAGE_KEYS = {"function", "granularity", "inputs", "outputs", "params", "code", "publish", "volatile", "doc"}
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,9 @@ class StageSpec:
     params: dict[str, Any]
     code: list[Path]
     publish: list[str] = field(default_factory=list)   # outputs copied to the survey's reports dir
+    # volatile: not cached, recomputed whenever reports are published (timing/memory pages
+    # read the cache's metadata records, which differ on every run)
+    volatile: bool = False
 
     @property
     def per_frame(self) -> bool:
@@ -191,8 +194,11 @@ def load_pipeline(path: str | Path) -> Pipeline:
         for o in publish:
             if o not in outputs:
                 raise PipelineError(f"{path}: stage '{name}': publishes unknown output '{o}'")
+        volatile = bool(s.get("volatile", False))
+        if volatile and gran != "global":
+            raise PipelineError(f"{path}: stage '{name}': a volatile stage must be global")
         stages[name] = StageSpec(name, s.get("function", ""), gran, inputs, outputs,
-                                 dict(s.get("params") or {}), code, publish)
+                                 dict(s.get("params") or {}), code, publish, volatile)
 
     for st in stages.values():
         for iname, ref in st.inputs.items():
@@ -203,10 +209,14 @@ def load_pipeline(path: str | Path) -> Pipeline:
                     raise PipelineError(f"{where}: unknown source '{ref.name}'{_suggest(ref.name, opts)}")
                 if ref.name in PER_FRAME_SOURCES and not st.per_frame:
                     raise PipelineError(f"{where}: source '{ref.name}' exists per frame; stage is global")
+                if ref.name == "run_records" and not st.volatile:
+                    raise PipelineError(f"{where}: only a volatile stage may read run_records (they change every run)")
             else:
                 up = stages.get(ref.name)
                 if up is None:
                     raise PipelineError(f"{where}: unknown stage '{ref.name}'{_suggest(ref.name, stages)}")
+                if up.volatile:
+                    raise PipelineError(f"{where}: stage '{ref.name}' is volatile (not cached); nothing may read it")
                 if ref.output not in up.outputs:
                     raise PipelineError(f"{where}: stage '{ref.name}' has no output '{ref.output}'"
                                         f"{_suggest(ref.output, up.outputs)}")

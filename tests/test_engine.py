@@ -40,7 +40,7 @@ def artifact_bytes(cache_dir: Path, reports: Path) -> dict[str, bytes]:
             if p.is_file() and p.name != "meta.json":
                 out[f"{s}/{k}/{p.relative_to(d)}"] = p.read_bytes()
     for p in sorted(reports.rglob("*")):
-        if p.is_file():
+        if p.is_file() and "timing" not in p.parts:   # the volatile timing page differs by design
             out[f"reports/{p.relative_to(reports)}"] = p.read_bytes()
     return out
 
@@ -114,6 +114,10 @@ def test_report_recomputes_nothing(tiny_survey):
     lampflow("report", tiny_survey)
     assert run_ids(cache) == before
     assert (tiny_survey.parent / "reports" / "summary.json").is_file()
+    timing = json.loads((tiny_survey.parent / "reports" / "timing" / "records.json").read_text())
+    # the volatile page is rendered from the metadata records of every entry
+    assert timing["entries"] == len(before) and timing["frames_timed"] == 40 * 2
+    assert timing["stages"] == ["brightness", "frames", "histogram", "summary"]
 
 
 @pytest.mark.parametrize("delays", [(0.8, 2.0, 3.5)])

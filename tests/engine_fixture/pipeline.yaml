@@ -27,3 +27,11 @@ stages:
     params: {label: "toy", sleep_s: 0.0}
     publish: [report]
     code: [toy_stages.py]
+  timing:
+    function: toy_stages:timing
+    granularity: global
+    volatile: true
+    inputs: {records: source.run_records, table: summary.table}
+    outputs: {report: files}
+    publish: [report]
+    code: [toy_stages.py]

@@ -33,3 +33,11 @@ def summary(stats, frame_poses, note, params):
     doc = {"rows": len(stats), "note": note.strip(), "label": params["label"]}
     return {"table": table, "report": {"summary.json": json.dumps(doc, sort_keys=True).encode(),
                                        "sub/means.csv": stats.to_csv(index=False).encode()}}
+
+
+def timing(records, table, params):
+    """Volatile toy stage: a page built from the cache's metadata records."""
+    e = records["entries"]
+    doc = {"entries": len(e), "stages": sorted(e.stage.unique().tolist()), "frames_timed": len(records["frames"]),
+           "total_seconds": float(e.seconds.sum())}
+    return {"report": {"timing/records.json": json.dumps(doc, sort_keys=True).encode()}}
