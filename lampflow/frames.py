@@ -174,8 +174,9 @@ def _read_timestamps(path: Path) -> tuple[np.ndarray, list[str] | None]:
                 if len(parts) == 1:
                     times.append(float(parts[0]))
                 elif len(parts) == 2:
+                    t = float(parts[1])
                     names.append(parts[0])
-                    times.append(float(parts[1]))
+                    times.append(t)
                 else:
                     raise ValueError
             except ValueError:
