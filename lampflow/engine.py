@@ -118,6 +118,8 @@ class Context:
     T_D_C: np.ndarray | None
     batches: list[list[int]] = field(default_factory=list)          # frame ids of each batch
     batch_keys: dict[str, list[str]] = field(default_factory=dict)  # per-frame stage (and "frames") -> key per batch
+    drop_after_use: set[str] = field(default_factory=set)           # stages whose entries go once all readers commit
+    dependants: dict[str, list[str]] = field(default_factory=dict)  # task id -> ids of the tasks that read it
 
 
 @dataclass
@@ -246,6 +248,10 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
                   frame_table=frame_table, camera=camera, T_D_C=T_D_C, batches=batches,
                   batch_keys={s: [tasks[f"{s}:{b}"].key for b in range(len(batches))]
                               for s in [FRAMES] + [s for s in wanted if pipeline.stages[s].per_frame]})
+    ctx.drop_after_use = set(survey.drop_after_use) if survey is not None else set()
+    for t in tasks.values():
+        for d in t.deps:
+            ctx.dependants.setdefault(d, []).append(t.id)
     order = ([FRAMES] if batches else []) + [s for s in pipeline.stages if s in wanted]
     n_total = 0 if frame_table is None else len(frame_table)
     n_posed = 0 if frame_table is None else int(frame_table.pose_ok.sum())
@@ -427,7 +433,26 @@ def run_task(ctx: Context, task: Task) -> str:
             for name, value in outputs.items():
                 write_output(d, name, formats[name], value)
             cache.commit(d, task.stage, task.key, meta)
+    _drop_used_inputs(ctx, task, cache)
     return task.key
+
+
+def _drop_used_inputs(ctx: Context, task: Task, cache: Cache) -> None:
+    """Delete entries of ``drop_after_use`` stages that every reader has now committed."""
+    if not ctx.drop_after_use:
+        return
+    plan = _saved_plan(ctx.cache_root, ctx.run_id) if (Path(ctx.cache_root) / "plans" /
+                                                       f"{ctx.run_id}.pickle").exists() else None
+    if plan is None:
+        return
+    for dep in task.deps:
+        up = plan.tasks.get(dep)
+        if up is None or up.stage not in ctx.drop_after_use:
+            continue
+        readers = ctx.dependants.get(dep, [])
+        if all(cache.has(plan.tasks[r].stage, plan.tasks[r].key) for r in readers):
+            with cache.compute_lock(up.key):
+                cache.remove(up.stage, up.key)
 
 
 def _compute_frames(ctx: Context, task: Task):
@@ -538,9 +563,22 @@ def _compute_stage(ctx: Context, task: Task):
 # scheduling
 
 def pending_tasks(plan: Plan, force: set[str] = frozenset()) -> dict[str, Task]:
-    """Tasks whose entries are not committed (``force``d stages count as not committed)."""
+    """Tasks to run: not committed (``force``d stages count as not committed) and needed.
+
+    A missing entry is needed when nothing reads it (a result of the run) or when a
+    needed task reads it. So an entry dropped after use (``drop_after_use``) whose
+    readers are all committed is not recomputed by a rerun.
+    """
     cache = Cache(plan.ctx.cache_root)
-    return {tid: t for tid, t in plan.tasks.items() if t.stage in force or not cache.has(t.stage, t.key)}
+    missing = {tid for tid, t in plan.tasks.items() if t.stage in force or not cache.has(t.stage, t.key)}
+    needed: set[str] = set()
+    for tid in reversed(list(plan.tasks)):      # tasks are in dependency order; walk readers first
+        if tid not in missing:
+            continue
+        readers = plan.ctx.dependants.get(tid, [])
+        if plan.tasks[tid].stage in force or not readers or any(r in needed for r in readers):
+            needed.add(tid)
+    return {tid: plan.tasks[tid] for tid in plan.tasks if tid in needed}
 
 
 def dask_graph(plan: Plan, todo: dict[str, Task]) -> dict:
@@ -609,7 +647,7 @@ def execute(plan: Plan, *, scheduler: str = "sync", workers: int = 1, force: set
     for t in plan.tasks.values():
         if t.stage in force:
             cache.remove(t.stage, t.key)
-    todo = pending_tasks(plan)
+    todo = pending_tasks(plan, force)
     graph = dask_graph(plan, todo)
     t0 = time.perf_counter()
     plan_file = save_plan(plan) if graph else None

@@ -15,6 +15,7 @@ cache: cache/                               # default: <project>/cache
 reports: reports/                           # default: <project>/reports/<name>
 scheduler: {kind: processes, workers: 2}    # sync | threads | processes | local | {address: tcp://host:8786}
 batch_size: 32                              # frames per per-frame task
+drop_after_use: [tensors]                   # delete these stages' entries once everything reading them committed
 ```
 
 Source fields (catalogue, building, ground_truth, …) are those declared under
@@ -35,7 +36,8 @@ from .errors import InputError
 from .pipeline import Pipeline
 from .transforms import pose_from_tq
 
-ENGINE_FIELDS = ("name", "frames", "camera", "poses", "params", "cache", "reports", "scheduler", "batch_size")
+ENGINE_FIELDS = ("name", "frames", "camera", "poses", "params", "cache", "reports", "scheduler", "batch_size",
+                 "drop_after_use")
 SCHEDULER_KINDS = ("sync", "threads", "processes", "local")
 DEFAULT_MAX_GAP_S = 1.5   # 3 periods of the ≈2 Hz rig
 
@@ -56,6 +58,7 @@ class Survey:
     reports: Path | None
     scheduler: dict[str, Any] = field(default_factory=dict)
     batch_size: int = 32
+    drop_after_use: list[str] = field(default_factory=list)
 
     @property
     def base(self) -> Path:
@@ -242,6 +245,15 @@ def load_survey(path: str | Path, pipeline: Pipeline) -> Survey:
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise InputError(path, "batch_size", f"expected an integer ≥ 1, got {batch!r}")
 
+    drop = doc.get("drop_after_use") or []
+    if not isinstance(drop, list) or not all(isinstance(d, str) for d in drop):
+        raise InputError(path, "drop_after_use", f"expected a list of stage names, got {drop!r}")
+    for d in drop:
+        if d not in pipeline.stages:
+            raise InputError(path, "drop_after_use", f"unknown stage '{d}'{_suggest(d, pipeline.stages)}")
+        if pipeline.stages[d].publish:
+            raise InputError(path, "drop_after_use", f"stage '{d}' publishes reports; it cannot be dropped")
+
     return Survey(path=path, name=name, frames=frames, intrinsics=intrinsics, T_D_C=T_D_C, poses=pose_file,
                   max_gap_s=float(max_gap), on_gap=on_gap, sources=sources, params=checked,
-                  cache=opt_dir("cache"), reports=opt_dir("reports"), scheduler=sched, batch_size=batch)
+                  cache=opt_dir("cache"), reports=opt_dir("reports"), scheduler=sched, batch_size=batch, drop_after_use=drop)

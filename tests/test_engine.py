@@ -203,3 +203,19 @@ def test_two_concurrent_runs_share_one_cache(tmp_path):
     ref = make_tiny_survey(tmp_path / "r", extra="params: {brightness: {sleep_s: 0.03}}\n")
     lampflow("run", ref, "--scheduler", "sync")
     assert artifact_bytes(cache, s.parent / "reports") == artifact_bytes(ref.parent / "cache", ref.parent / "reports")
+
+
+def test_drop_after_use_removes_entries_and_rerun_computes_nothing(tmp_path):
+    s = make_tiny_survey(tmp_path / "d", extra="drop_after_use: [brightness]\n")
+    cache = s.parent / "cache"
+    lampflow("run", s, "--scheduler", "sync")
+    first = run_ids(cache)
+    assert not any(st == "brightness" for st, _ in first)       # dropped once histogram and summary committed
+    assert sum(1 for st, _ in first if st == "histogram") == 5
+    lampflow("run", s, "--scheduler", "sync")
+    assert run_ids(cache) == first                              # not recomputed: nothing missing needs it
+    lampflow("run", s, "--scheduler", "sync", "--force", "histogram")
+    forced = run_ids(cache)
+    new = {k for k in forced if k not in first or forced[k] != first[k]}
+    # recomputing histogram needs brightness again (then dropped again)
+    assert {st for st, _ in new} == {"histogram"} and not any(st == "brightness" for st, _ in forced)
