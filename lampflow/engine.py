@@ -520,11 +520,11 @@ def _compute_stage(ctx: Context, task: Task):
                 kwargs[iname] = images[fid]
             elif iname in per_frame_inputs:
                 v = grouped[iname]
-                if isinstance(v, dict):
+                if isinstance(v, ArrayTree):      # (an ArrayTree is a dict too: test it first)
+                    kwargs[iname] = v.subtree(f"frame_{fid}")
+                else:
                     empty = whole[iname].drop(columns="frame_id").iloc[0:0]
                     kwargs[iname] = v.get(fid, empty)
-                else:
-                    kwargs[iname] = v.subtree(f"frame_{fid}")
             else:
                 kwargs[iname] = whole[iname]
         else:
