@@ -245,3 +245,61 @@ def test_dark_frame_and_tiny_blob(catalogue):
     tiny = df[(df["bbox_x0"] >= 98) & (df["bbox_x1"] <= 106)]
     assert len(tiny) == 1 and tiny["model_id"].iloc[0] == "" and tiny["reason"].iloc[0] == "area"
     assert tiny["hyp_id"].iloc[0] == -1
+
+
+# ------------------------------------------------------------------ additions
+def test_planar_ambiguity_both_poses_refined(catalogue):
+    # A small square seen at a grazing angle: the two planar solutions are mirror
+    # images about the line of sight with nearly equal error; the stage keeps the
+    # one whose roll passes (the true one), whichever the iterative solve returns.
+    model = catalogue["model_3"]
+    T_C_O, uv = project_lamp(model, camera_pose(20), lamp_pose(0.4, 6.0, 1.4, 20))
+    sols = __import__("lampflow.stages.candidates", fromlist=["x"]).solve_emitter_poses(
+        model.emitter_corners, uv, CAM, "planar_lm")
+    errs = sorted(rms for _, rms in sols)
+    assert len(sols) == 2 and errs[0] < 1e-3 and errs[1] < 1.0   # within pixel noise of each other
+    rolls = sorted(abs(pose_angles(T)[1]) for T, _ in sols)
+    assert rolls[0] < 1.0 and rolls[1] > 90.0
+    df = detect_candidates(render([uv]), CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    row = df[df["model_id"] == "model_3"].iloc[0]
+    assert row["kept"] and abs(row["roll_deg"]) < 10
+    assert np.degrees(np.arccos(np.clip(pose_from_row(row)[:3, 2] @ T_C_O[:3, 2], -1, 1))) < 10
+
+
+def test_border_truncation():
+    from lampflow.stages.candidates import truncated_by_border
+    inside = np.array([[100, 100], [100, 120], [200, 120], [200, 100]], float)
+    cut = np.array([[550, 100], [550, 120], [639.5, 121], [639.5, 99]], float)
+    corner_touch = np.array([[600, 100], [639.5, 110], [600, 120], [580, 110]], float)
+    assert not truncated_by_border(inside, 640, 480, 1.5)
+    # a linear lamp leaving the image at its short end keeps its long axis: kept
+    assert not truncated_by_border(cut, 640, 480, 1.5)
+    # the same blob cut along its length: truncated
+    assert truncated_by_border(np.array([[550, 100], [639.5, 100], [639.5, 130], [550, 130]]), 640, 480, 1.5)
+    assert truncated_by_border(np.array([[-0.5, 10], [-0.5, 30], [40, 30], [40, 10]]), 640, 480, 1.5)
+    assert not truncated_by_border(corner_touch, 640, 480, 1.5)
+    assert truncated_by_border(np.array([[10, 479.5], [10, 400], [50, 400], [50, 479.5]]), 640, 480, 1.5)
+
+
+def test_vectorized_pose_columns_match_shared_helper():
+    from lampflow.stages.candidates import _fill_pose_columns
+    from lampflow.transforms import pose_to_row
+    rng = np.random.default_rng(4)
+    Ts = [make_pose(Rotation.from_rotvec(rng.normal(0, 2, 3)), rng.normal(0, 3, 3)) for _ in range(20)]
+    rows = [{"_T": T} for T in Ts]
+    _fill_pose_columns(rows)
+    for r, T in zip(rows, Ts):
+        ref = pose_to_row(T)
+        assert "_T" not in r and all(r[c] == pytest.approx(ref[c], abs=1e-12) for c in ref)
+
+
+def test_thresholds_with_saturation_spread_below_255():
+    # Saturated lamps whose values spread over 246–255 (noise, compression): the
+    # smoothed peak is dense at 246–254 but diluted below B_u at 255 itself.
+    F_hat = np.full(256, 0.01)
+    F_hat[60:121] = 4.0                     # background
+    F_hat[246:255] = 1.02
+    F_hat[255] = 0.95
+    F_hat[240:246] = np.linspace(0.02, 0.9, 6)
+    t_lower, t_upper = histogram_thresholds(F_hat, 1.0, 0.015, 11)
+    assert t_lower == 121 and 238 <= t_upper <= 241

@@ -1,0 +1,146 @@
+"""Algorithm 1 "Fit polygon" of the paper (§3.2, "Shape estimation").
+
+A bright blob's outline is reduced to a ``k``-gon that approximates the lamp's
+light-emitting surface: start from the convex hull of the blob's points and
+repeatedly remove the vertex (or edge) whose removal changes the area least,
+until ``k`` vertices remain.
+
+Two score/generator pairs (paper eqs. innerAS–outerAG), indices circular:
+
+* inner: ``S_inner(P, i) = A(P_i, P_{i+1}, P_{i+2})`` and ``G_inner(P, i) = P_i`` —
+  drop vertex ``P_{i+1}``; the polygon shrinks by exactly that triangle
+  (the result stays inside the hull).
+* outer: ``S_outer(P, i) = A(P_i, I(P, i), P_{i+1})`` and ``G_outer(P, i) = I(P, i)``,
+  ``I(P, i)`` the intersection of the lines ``P_{i-1}P_i`` and ``P_{i+1}P_{i+2}`` —
+  replace edge ``P_iP_{i+1}`` by the apex ``I``; the polygon grows by exactly that
+  triangle (the result contains the hull).
+
+The paper combines them by "generating two scores for each point": every vertex
+carries both scores, the overall minimum picks the vertex *and* the generator.
+The outer move is only defined when the two neighbouring edges converge beyond
+the removed edge (``I`` lies ahead of ``P_i`` along ``P_{i-1}→P_i`` and ahead of
+``P_{i+1}`` along ``P_{i+2}→P_{i+1}``); with parallel or diverging lines its
+score is +inf, so a triangle-like hull falls back to inner moves.
+
+Written by hand because it is the paper's own contribution (OpenCV's
+``approxPolyDP`` does Douglas–Peucker, which neither fixes ``k`` nor bounds the area).
+
+Deviation from the listing: Algorithm 1 recomputes only ``S_m`` after a removal,
+but the scores of the neighbours ``m-2 … m+1`` also depend on the changed
+vertices; we recompute them all (vectorized, negligible cost at hull sizes of
+tens to a few hundred points) so every step really takes the cheapest move.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+VARIANTS = ("combined", "inner", "outer")
+
+
+def signed_area(poly: np.ndarray) -> float:
+    """Shoelace signed area of an (n, 2) polygon (positive = counter-clockwise in x-right/y-up axes)."""
+    p = np.asarray(poly, float)
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull (m, 2) float64 of (n, 2) points, counter-clockwise in x-right/y-up axes.
+
+    Collinear points are dropped (``cv2.convexHull``); ordering is normalised so
+    that :func:`signed_area` is positive, which the outer score's side test relies on.
+    """
+    pts = np.asarray(points, np.float32).reshape(-1, 2)
+    if len(pts) < 3:
+        return pts.astype(float)
+    hull = cv2.convexHull(pts, clockwise=False).reshape(-1, 2).astype(float)
+    if signed_area(hull) < 0:
+        hull = hull[::-1]
+    return hull
+
+
+def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Unsigned area of triangles (a, b, c), each (n, 2)."""
+    return 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                        - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+
+def _inner_scores(C: np.ndarray) -> np.ndarray:
+    """``S_inner(C, i) = A(C_i, C_{i+1}, C_{i+2})`` for every i."""
+    return _tri_area(C, np.roll(C, -1, 0), np.roll(C, -2, 0))
+
+
+def _outer_scores(C: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """``S_outer(C, i) = A(C_i, I(C, i), C_{i+1})`` and the apexes ``I(C, i)``.
+
+    ``I(C, i)`` = intersection of line (C_{i-1}, C_i) with line (C_{i+1}, C_{i+2}).
+    Score +inf where the lines are parallel or meet on the wrong side.
+    """
+    prev, cur, nxt, nxt2 = np.roll(C, 1, 0), C, np.roll(C, -1, 0), np.roll(C, -2, 0)
+    d1 = cur - prev            # direction of the incoming edge, continued beyond C_i
+    d2 = nxt - nxt2            # direction of the outgoing edge, continued backwards beyond C_{i+1}
+    # Solve cur + s·d1 = nxt + t·d2.
+    denom = d1[:, 0] * (-d2[:, 1]) - d1[:, 1] * (-d2[:, 0])
+    r = nxt - cur
+    scale = np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1)
+    ok = np.abs(denom) > eps * np.maximum(scale, eps)
+    safe = np.where(ok, denom, 1.0)
+    s = (r[:, 0] * (-d2[:, 1]) - r[:, 1] * (-d2[:, 0])) / safe
+    t = (d1[:, 0] * r[:, 1] - d1[:, 1] * r[:, 0]) / safe
+    ok &= (s > 0) & (t > 0)
+    apex = cur + s[:, None] * d1
+    score = np.where(ok, _tri_area(cur, apex, nxt), np.inf)
+    apex[~ok] = cur[~ok]
+    return score, apex
+
+
+def fit_polygon(points: np.ndarray, k: int, variant: str = "combined") -> np.ndarray:
+    """Algorithm 1: approximate the points' convex hull by a ``k``-gon.
+
+    Parameters
+    ----------
+    points : (n, 2) array, px (any 2D frame); a blob contour or any point set.
+    k : number of vertices of the result (≥ 3).
+    variant : ``"combined"`` (the paper's choice: both scores per vertex, minimum
+        over both), ``"inner"`` (result ⊆ hull) or ``"outer"`` (result ⊇ hull).
+
+    Returns
+    -------
+    (k', 2) float64 vertices, counter-clockwise in x-right/y-up axes (i.e. with
+    positive :func:`signed_area`; in image axes with y down that is clockwise on
+    screen). ``k' = k`` unless the hull itself has fewer than ``k`` vertices, in
+    which case the hull is returned unchanged.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    if k < 3:
+        raise ValueError("k must be at least 3")
+    C = convex_hull(points)
+    while len(C) > k:
+        n = len(C)
+        s_in = _inner_scores(C) if variant != "outer" else np.full(n, np.inf)
+        if variant != "inner":
+            s_out, apex = _outer_scores(C)
+        else:
+            s_out, apex = np.full(n, np.inf), C
+        if not np.isfinite(s_out).any() and not np.isfinite(s_in).any():
+            # Outer-only with no convergent edge pair (impossible for a convex
+            # polygon with n ≥ 5, whose exterior angles sum to 2π): fall back to an
+            # inner move so the loop terminates.
+            s_in = _inner_scores(C)
+        m_in, m_out = int(np.argmin(s_in)), int(np.argmin(s_out))
+        if s_out[m_out] < s_in[m_in]:
+            C[m_out] = apex[m_out]          # G_outer: C_m <- I(C, m)
+            m = m_out
+        else:
+            m = m_in                         # G_inner: C_m <- C_m (unchanged)
+        C = np.delete(C, (m + 1) % n, axis=0)   # RemoveElement(C, m+1)
+    return C
+
+
+def fit_polygon_from_mask(mask: np.ndarray, k: int, variant: str = "combined") -> np.ndarray:
+    """Convenience: :func:`fit_polygon` of the outer contour points of a binary mask (px)."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pts = np.concatenate([c.reshape(-1, 2) for c in contours]) if contours else np.zeros((0, 2))
+    return fit_polygon(pts, k, variant)

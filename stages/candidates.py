@@ -1,0 +1,538 @@
+"""Stage ``candidates``: per-frame pose candidates from bright blobs (paper §3.2).
+
+Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
+
+1. 3×3 normalized box filter (``box_kernel``).
+2. Normalized histogram ``F[k] = f[k]·256/(m·n)`` of the smoothed image (mean
+   bin value 1), smoothed by an 11-sample centred moving average (``hist_smooth``;
+   bins outside 0…255 count as empty) → ``F̂``.
+3. Thresholds ``T_L`` (``b_upper`` = B_u = 1) and ``T_U`` (``b_lower`` = B_l = 0.015),
+   see :func:`histogram_thresholds` for how the paper's formula is read; the
+   binary image is ``smoothed ≥ T_U``.
+4. Morphological opening (``opening_kernel`` px, elliptic), external contours
+   (Suzuki–Abe, ``cv2.findContours``), contours whose gap is ≤ ``merge_distance_px``
+   merged into one blob by the convex hull of their union (a lamp's tubes
+   separated by a dark bar become one blob).
+5. Algorithm 1 (:func:`lampflow.polyfit.fit_polygon`, combined inner/outer
+   scores) with ``k`` = number of emitter corners of each catalogue model.
+6. PnP of the model's emitter corners against the fitted polygon, one
+   hypothesis per corner correspondence that the emitter's symmetry does not
+   make redundant. The paper's solver is ``SOLVEPNP_ITERATIVE`` (Levenberg–
+   Marquardt; ``pnp_method: iterative``); the default ``planar_lm`` refines *both*
+   solutions of the planar ambiguity with the same LM and keeps the one that
+   passes the filters (see :func:`solve_emitter_poses` for the measurement).
+7. Filters on distance, roll, tilt (and reprojection error, cheirality), each
+   failing test recorded in ``reason``. Not in the paper: blobs cut by the
+   image border (:func:`truncated_by_border`) are rejected before PnP
+   (``border_margin_px``, −1 disables):
+   their polygon is the visible part of the emitter, not the emitter, so their
+   pose is wrong, and the lamp is whole in neighbouring frames. Measured with
+   benchmarks/candidates.py (office, seed 101, 640×480, 40 frames): 475 distractor
+   blobs, nearly all windows of the far wall cut by the bottom edge; without the
+   border test 35 % of them were rejected.
+
+Angles of a hypothesis, from ``T_C_O = [R | t]`` (camera ← lamp), with
+``n = R[:, 2]`` the lamp's emission direction (+z_O, towards the floor) in the
+camera frame and ``r = t / |t|`` the viewing ray to the emitter centre:
+
+* ``distance_m = |t|`` (camera centre to emitter centre).
+* ``tilt_deg = asin(-n · r)``: angle between the viewing ray and the lamp's
+  (ceiling) plane, positive when the emitter faces the camera. 90° = looking
+  straight up at the lamp, 0° = grazing; negative = seen from behind. For a
+  horizontal ceiling lamp this is the elevation of the lamp above the camera's
+  horizon, independent of how the camera is held. Kept if in
+  [``tilt_min_deg``, ``tilt_max_deg``] = [10°, 90°] (paper).
+* ``roll_deg = atan2(n_x, n_y)``: the roll of the camera about its optical axis
+  implied by the hypothesis if the lamp hangs horizontally — the angle from the
+  image's downward axis (+v) to the image-plane projection of the emission
+  direction, in (−180°, 180°]. The candidates stage has no gravity (poses are
+  not an input), so, as the paper does, it assumes the camera is held roughly
+  upright and keeps |roll| ≤ ``roll_max_deg`` = 20°. For a camera rolled by ρ
+  and pitched up by any angle < 90° a ceiling lamp gives exactly ρ; a bright
+  rectangle on a side wall gives about ±90°, one on the floor (a reflection)
+  about 180°. When the emission direction is within ``roll_free_cone_deg`` of
+  the optical axis (looking straight at the emitter) the roll is undefined —
+  any rotation about the axis shows the same lamp — and the roll test is not
+  applied (the value is still reported).
+
+Hypotheses are generated, per blob and per model with ``k`` corners, as follows.
+The fitted polygon is ordered like a lamp's emitter seen from below (the
+emitter corners are counter-clockwise seen from +z_O; projected, that is a
+negative shoelace area in (u, v) with v down — counter-clockwise on screen).
+Correspondence ``s`` pairs emitter corner ``j`` with image corner ``(j+s) mod k``;
+a cyclic-shift symmetry by ``r`` in ``emitter_symmetries`` maps ``s`` to ``s−r``
+with the *same physical pose*, so one representative (smallest ``s``) per orbit is
+solved: 2 hypotheses for a rectangle (long side along either pair of image
+sides), 1 for a square, 1 for a circle (``emitter_kind == "circle"``: every shift
+is a symmetry). Mirror permutations are ignored: they would show the emitter
+from above.
+
+Output ``candidates`` (one row per hypothesis, plus one row per blob that yields
+none, with ``model_id == ""``), columns:
+
+========== ======= ==========================================================
+blob_id    int     blob index in this frame (0-based, ordered by bbox_y0, bbox_x0)
+hyp_id     int     hypothesis index in this frame (0-based), -1 for blob-only rows
+model_id   str     catalogue model id ("" for blob-only rows)
+k          int     number of polygon corners fitted (0 if none)
+corners_px str     JSON list of [u, v] (frame px): the fitted polygon, in the
+                   order of the model's ``emitter_corners`` (the PnP correspondence);
+                   blob-only rows: the polygon for the smallest catalogue k, or
+                   the blob's hull when no polygon could be fitted
+blob_area_px float area of the blob's member contours (``cv2.contourArea`` summed), px²
+bbox_x0 … bbox_y1 int  blob bounding box, px, inclusive-exclusive (x1 = x0 + width)
+tx … qw    float   ``T_C_O`` from PnP (m, scalar-last quaternion); NaN for blob-only rows
+distance_m float   |t|, m
+roll_deg   float   see above, degrees
+tilt_deg   float   see above, degrees
+reproj_px  float   RMS distance between fitted and reprojected corners, px
+kept       bool    passed every filter (goes on to the tensor stage)
+reason     str     "" when kept, else ";"-joined failures among: ``behind_camera``,
+                   ``reproj``, ``distance``, ``roll``, ``tilt``; blob-only rows:
+                   ``area`` (blob smaller than ``min_blob_area_px``), ``border``
+                   (a side of the fitted polygon lies along the image edge, within
+                   ``border_margin_px``: the polygon is truncated, so is its pose), ``hull``
+                   (hull has fewer than k vertices), ``no_model`` (no model has
+                   k ≥ 4 corners)
+t_lower    int     T_L of this frame (grey level)
+t_upper    int     T_U of this frame (grey level); the binary image is smoothed ≥ T_U
+========== ======= ==========================================================
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+from scipy.ndimage import uniform_filter1d
+from scipy.spatial.transform import Rotation
+
+from lampflow.polyfit import fit_polygon, signed_area
+from lampflow.transforms import POSE_COLUMNS
+
+COLUMNS = (["blob_id", "hyp_id", "model_id", "k", "corners_px", "blob_area_px",
+            "bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1"] + list(POSE_COLUMNS)
+           + ["distance_m", "roll_deg", "tilt_deg", "reproj_px", "kept", "reason",
+              "t_lower", "t_upper"])
+
+DEFAULT_PARAMS: dict[str, Any] = {
+    "box_kernel": 3,
+    "hist_smooth": 11,
+    "b_upper": 1.0,
+    "b_lower": 0.015,
+    "opening_kernel": 3,
+    "merge_distance_px": 6,
+    "min_blob_area_px": 20.0,
+    "border_margin_px": 1.5,
+    "border_side_ratio": 0.5,
+    "roll_max_deg": 20.0,
+    "roll_free_cone_deg": 15.0,
+    "tilt_min_deg": 10.0,
+    "tilt_max_deg": 90.0,
+    "distance_min_m": 0.3,
+    "distance_max_m": 15.0,
+    "max_reproj_px": 3.0,
+    "pnp_method": "planar_lm",
+}
+
+
+# --------------------------------------------------------------------------- blobs
+PIXEL_CORNERS = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+
+
+def smoothed_histogram(image: np.ndarray, hist_smooth: int = 11) -> np.ndarray:
+    """``F̂``: the normalized histogram ``F[k] = f[k]·256/(m·n)`` (paper eq. 3) of a
+    uint8 image, smoothed by a centred ``hist_smooth``-sample moving average.
+
+    Bins outside 0…255 count as empty (zero padding), so a saturation peak at 255
+    is averaged with the empty bins beyond it, as a plain moving average does.
+    Returns (256,) float64 with mean 1 before smoothing.
+    """
+    img = np.asarray(image)
+    f = np.bincount(img.ravel(), minlength=256)[:256].astype(float)
+    F = f * 256.0 / img.size
+    if hist_smooth <= 1:
+        return F
+    return uniform_filter1d(F, size=int(hist_smooth), mode="constant", cval=0.0)
+
+
+def histogram_thresholds(F_hat: np.ndarray, b_upper: float = 1.0,
+                         b_lower: float = 0.015, edge_bins: int = 11) -> tuple[int, int]:
+    """The paper's thresholds ``(T_L, T_U)`` from the smoothed histogram ``F̂``.
+
+    Read literally, ``T_L = max{k | F̂[k] < B_u}`` is 255 for almost every image
+    (the top bins are nearly empty), which contradicts the paper's description
+    ("using T_L … the background is mainly removed", Fig. th). What the paper
+    describes is the end of region (i), the dense background mass: ``T_L`` is
+    the first grey level *after* the last dense bin (``F̂ ≥ B_u``) that precedes
+    the bright flat region (ii). We therefore scan down from 255: skip a dense
+    saturation peak (region iii) if there is one, skip the sparse region (ii),
+    and put ``T_L`` one above the first dense bin met — i.e.
+    ``T_L = 1 + max{k < k_iii | F̂[k] ≥ B_u}`` where ``k_iii`` is the start of the
+    top dense run (256 when there is none). The peak is looked for within the top
+    ``edge_bins`` (= the moving-average width) grey levels, because zero padding
+    dilutes ``F̂`` at 255 itself. Without the peak rule a frame whose lamps
+    saturate more than ~4 % of the pixels would get ``T_L = 256`` (measured:
+    demo scene, seed 101, a lamp at 1.3 m lost in 2 frames before this rule
+    looked below 255).
+
+    ``T_U = min{k ≥ T_L | dF̂[k] > B_l}`` with the forward difference
+    ``dF̂[k] = F̂[k+1] − F̂[k]``: the grey level where the histogram starts rising
+    towards the saturation peak, which trims the halo around the light source.
+    When the histogram never rises after ``T_L`` (no saturated source) ``T_U = T_L``.
+
+    Returns integer grey levels with ``0 ≤ T_L ≤ T_U ≤ 255``.
+    """
+    F_hat = np.asarray(F_hat, float)
+    dense = F_hat >= b_upper
+    k = 255
+    while k > 255 - edge_bins and not dense[k]:   # the moving average's diluted top edge
+        k -= 1
+    if not dense[k]:
+        k = 255                          # no saturation peak: all of the top is region (ii)
+    while k >= 0 and dense[k]:          # region (iii): dense saturation peak
+        k -= 1
+    while k >= 0 and not dense[k]:      # region (ii): sparse bright values
+        k -= 1
+    t_lower = min(k + 1, 255) if k >= 0 else 0
+    dF = np.diff(F_hat)                 # dF[k] = F̂[k+1] − F̂[k], k = 0 … 254
+    rising = np.nonzero(dF[t_lower:] > b_lower)[0] if t_lower < 255 else np.array([], int)
+    t_upper = t_lower + int(rising[0]) if len(rising) else t_lower
+    return int(t_lower), int(t_upper)
+
+
+def bright_mask(frame: np.ndarray, box_kernel: int = 3, hist_smooth: int = 11,
+                b_upper: float = 1.0, b_lower: float = 0.015) -> tuple[np.ndarray, int, int]:
+    """Box-filter the frame, pick ``(T_L, T_U)`` and threshold: (uint8 mask 0/255, T_L, T_U)."""
+    img = np.asarray(frame)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    img = img.astype(np.uint8, copy=False)
+    smooth = cv2.blur(img, (int(box_kernel), int(box_kernel))) if box_kernel > 1 else img
+    t_lower, t_upper = histogram_thresholds(smoothed_histogram(smooth, hist_smooth),
+                                            b_upper, b_lower, max(int(hist_smooth), 1))
+    mask = np.where(smooth >= t_upper, 255, 0).astype(np.uint8)
+    return mask, t_lower, t_upper
+
+
+def find_blobs(mask: np.ndarray, opening_kernel: int = 3,
+               merge_distance_px: float = 6) -> list[dict[str, Any]]:
+    """Opening, contours and merging of adjacent contours (paper §3.2.1).
+
+    Contours whose pixels are within ``merge_distance_px`` of each other are
+    grouped (connected components of the mask dilated by a disc of that diameter:
+    cheaper than pairwise contour distances and the same grouping), and each
+    group becomes one blob whose outline is the convex hull of its contours.
+
+    Returns a list (ordered by bbox top, then left) of dicts: ``points`` (n, 2)
+    float64 px, the corners of the member contours' boundary pixels (pixel
+    centres at integer coordinates, so corners at ±0.5), ``area`` (px², summed
+    ``cv2.contourArea``), ``bbox`` (x0, y0, x1, y1) px.
+    """
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    if opening_kernel and opening_kernel > 1:
+        ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(opening_kernel),) * 2)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, ker)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return []
+    if merge_distance_px and merge_distance_px > 0:
+        d = int(math.ceil(merge_distance_px))
+        ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * (d // 2) + 1,) * 2)
+        _, labels = cv2.connectedComponents(cv2.dilate(m, ker))
+        group = [int(labels[c[0, 0, 1], c[0, 0, 0]]) for c in contours]
+    else:
+        group = list(range(len(contours)))
+    blobs = []
+    for g in sorted(set(group)):
+        members = [c for c, gi in zip(contours, group) if gi == g]
+        centres = np.concatenate([c.reshape(-1, 2) for c in members]).astype(float)
+        x, y, w, h = cv2.boundingRect(centres.astype(np.int32))
+        # The outline of the blob's pixel *squares*, not of their centres, which lie
+        # half a pixel inside the thresholded region (a 0.5 px inward bias per edge).
+        pts = (centres[:, None, :] + PIXEL_CORNERS[None]).reshape(-1, 2)
+        blobs.append({"points": pts,
+                      "area": float(sum(cv2.contourArea(c) for c in members)),
+                      "bbox": (int(x), int(y), int(x + w), int(y + h))})
+    blobs.sort(key=lambda b: (b["bbox"][1], b["bbox"][0]))
+    return blobs
+
+
+# --------------------------------------------------------------------------- poses
+def order_like_emitter(poly_px: np.ndarray) -> np.ndarray:
+    """Order an image polygon like a projected emitter seen from below.
+
+    The emitter corners are counter-clockwise seen from +z_O (from below); seen
+    by a camera below the lamp their projection has a negative shoelace area in
+    (u, v) pixel axes (v down). The polygon is reversed if needed.
+    """
+    p = np.asarray(poly_px, float)
+    return p[::-1].copy() if signed_area(p) > 0 else p.copy()
+
+
+def truncated_by_border(poly_px: np.ndarray, width: int, height: int, margin_px: float,
+                        min_side_ratio: float = 0.5) -> bool:
+    """True when the polygon is cut by the image border along one of its long sides.
+
+    A side is on the border when both its end points are within ``margin_px`` of
+    the same image edge (pixel-square outline: edges at −0.5 and W−0.5 / H−0.5).
+    The blob counts as truncated only if such a side is at least ``min_side_ratio``
+    of the polygon's longest side: a linear lamp leaving the image at its short
+    end keeps a trustworthy long axis (and must be found while ≥ 90 % visible),
+    whereas a bright area cut along its length (windows of a far wall at the
+    bottom edge) has no trustworthy shape. A corner merely touching is not a cut.
+    """
+    p = np.asarray(poly_px, float)
+    q = np.roll(p, -1, axis=0)
+    side = np.linalg.norm(q - p, axis=1)
+    lo, hi_x, hi_y = -0.5 + margin_px, width - 0.5 - margin_px, height - 0.5 - margin_px
+    on_border = (((p[:, 0] <= lo) & (q[:, 0] <= lo)) | ((p[:, 1] <= lo) & (q[:, 1] <= lo))
+                 | ((p[:, 0] >= hi_x) & (q[:, 0] >= hi_x)) | ((p[:, 1] >= hi_y) & (q[:, 1] >= hi_y)))
+    return bool(np.any(on_border & (side >= min_side_ratio * side.max())))
+
+
+def correspondence_shifts(model, k: int) -> list[int]:
+    """Representative cyclic shifts ``s`` (emitter corner j ↔ image corner j+s) of a model.
+
+    One per orbit of the cyclic-shift symmetries in ``model.emitter_symmetries``
+    (all shifts for ``emitter_kind == "circle"``); non-cyclic permutations are
+    ignored (they would show the emitter from above).
+    """
+    if getattr(model, "emitter_kind", "polygon") == "circle":
+        return [0]
+    base = np.arange(k)
+    rots = {0}
+    for perm in getattr(model, "emitter_symmetries", None) or []:
+        perm = np.asarray(perm, int)
+        for r in range(k):
+            if len(perm) == k and np.array_equal(perm, (base + r) % k):
+                rots.add(r)
+    seen: set[int] = set()
+    reps = []
+    for s in range(k):
+        if s in seen:
+            continue
+        reps.append(s)
+        seen.update((s - r) % k for r in rots)
+    return reps
+
+
+def pose_angles(T_C_O: np.ndarray) -> tuple[float, float, float]:
+    """``(distance_m, roll_deg, tilt_deg)`` of a lamp pose ``T_C_O`` (definitions in the module docstring)."""
+    R, t = T_C_O[:3, :3], T_C_O[:3, 3]
+    dist = float(np.linalg.norm(t))
+    n = R[:, 2]
+    ray = t / dist if dist > 0 else np.array([0.0, 0.0, 1.0])
+    tilt = math.degrees(math.asin(float(np.clip(-n @ ray, -1.0, 1.0))))
+    roll = math.degrees(math.atan2(float(n[0]), float(n[1])))
+    return dist, roll, tilt
+
+
+def off_axis_deg(T_C_O: np.ndarray) -> float:
+    """Angle (deg) between the lamp's emission direction reversed (−n) and the optical axis +z_C."""
+    return math.degrees(math.acos(float(np.clip(-T_C_O[2, 2], -1.0, 1.0))))
+
+
+def _pose(rvec, tvec) -> np.ndarray:
+    """4×4 ``T_C_O`` from OpenCV's (rvec, tvec); ``cv2.Rodrigues`` here because this
+    runs thousands of times per frame and scipy's per-call overhead dominated."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def solve_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray,
+                       camera) -> tuple[np.ndarray, float]:
+    """PnP (iterative Levenberg–Marquardt) of emitter corners → (``T_C_O``, RMS reprojection px)."""
+    obj = np.ascontiguousarray(corners_O, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(corners_px, np.float64).reshape(-1, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return np.full((4, 4), np.nan), float("inf")
+    T = _pose(rvec, tvec)
+    return T, reprojection_rms(T, corners_O, corners_px, camera)
+
+
+def reprojection_rms(T_C_O: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, camera) -> float:
+    """RMS distance (px) between ``corners_px`` and the corners projected with ``T_C_O``."""
+    proj = camera.project(T_C_O, corners_O)
+    return float(np.sqrt(np.mean(np.sum((proj - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
+
+
+def solve_emitter_poses(corners_O: np.ndarray, corners_px: np.ndarray, camera,
+                        method: str = "planar_lm") -> list[tuple[np.ndarray, float]]:
+    """Pose hypotheses ``[(T_C_O, RMS px), …]`` of one corner correspondence.
+
+    ``method="iterative"``: the paper's single ``SOLVEPNP_ITERATIVE`` (LM) solve.
+    ``method="planar_lm"`` (default): both solutions of the planar pose ambiguity
+    (``SOLVEPNP_IPPE``), each refined by Levenberg–Marquardt
+    (``cv2.solvePnPRefineLM``, the same cost as the paper's). Why: a small or
+    grazing emitter has two poses with nearly equal reprojection error, mirror
+    images about the line of sight; the iterative solve returns either, and the
+    wrong one has roll ≈ 180° and is filtered out. Measured with
+    benchmarks/candidates.py (office, seed 101, 640×480, 40 frames): the
+    iterative solve lost 13 of the 119 eligible lamp views to a flipped roll.
+    """
+    if method == "iterative":
+        return [solve_emitter_pose(corners_O, corners_px, camera)]
+    obj = np.ascontiguousarray(corners_O, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(corners_px, np.float64).reshape(-1, 1, 2)
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        n = 0
+    if not n:
+        return [solve_emitter_pose(corners_O, corners_px, camera)]
+    out = []
+    for rvec, tvec in zip(rvecs, tvecs):
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec.copy(), tvec.copy())
+        T = _pose(rvec, tvec)
+        out.append((T, reprojection_rms(T, corners_O, corners_px, camera)))
+    return out
+
+
+def filter_reasons(distance: float, roll: float, tilt: float, reproj: float, tz: float,
+                   params: dict[str, Any], off_axis: float = 90.0) -> list[str]:
+    """Names of the filters a hypothesis fails (empty list = kept).
+
+    ``off_axis`` (deg, :func:`off_axis_deg`): the roll test is skipped below
+    ``params["roll_free_cone_deg"]``, where roll is undefined.
+    """
+    out = []
+    if not tz > 0:
+        out.append("behind_camera")
+    if not reproj <= params["max_reproj_px"]:
+        out.append("reproj")
+    if not params["distance_min_m"] <= distance <= params["distance_max_m"]:
+        out.append("distance")
+    if not abs(roll) <= params["roll_max_deg"] and off_axis > params["roll_free_cone_deg"]:
+        out.append("roll")
+    if not params["tilt_min_deg"] <= tilt <= params["tilt_max_deg"]:
+        out.append("tilt")
+    return out
+
+
+# --------------------------------------------------------------------------- stage
+def _corners_json(p: np.ndarray) -> str:
+    return json.dumps([[round(float(u), 3), round(float(v), 3)] for u, v in np.asarray(p).reshape(-1, 2)])
+
+
+def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, Any]) -> dict[str, pd.DataFrame]:
+    """Per-frame pose candidates (paper §3.2): blobs → polygons → PnP → filters.
+
+    Parameters
+    ----------
+    frame : (H, W) uint8 greyscale frame.
+    camera : :class:`lampflow.camera.Camera` (frame pixels; distortion honoured by PnP).
+    catalogue : :class:`lampflow.catalogue.Catalogue`; uses each model's
+        ``emitter_corners`` (k, 3) m in frame O, ``emitter_kind``, ``emitter_symmetries``.
+    params : the stage's parameters (see pipeline.yaml; :data:`DEFAULT_PARAMS`).
+
+    Returns
+    -------
+    ``{"candidates": DataFrame}`` with the columns of the module docstring.
+    """
+    p = {**DEFAULT_PARAMS, **(params or {})}
+    mask, t_lower, t_upper = bright_mask(frame, int(p["box_kernel"]), int(p["hist_smooth"]),
+                                         float(p["b_upper"]), float(p["b_lower"]))
+    blobs = find_blobs(mask, int(p["opening_kernel"]), float(p["merge_distance_px"]))
+    H, W = np.shape(frame)[:2]
+
+    models = list(catalogue.models.values())
+    model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
+    model_shifts = {m.id: correspondence_shifts(m, model_k[m.id]) for m in models}
+    ks = sorted({k for k in model_k.values() if k >= 4})
+    rows: list[dict[str, Any]] = []
+    nan_pose = {c: float("nan") for c in POSE_COLUMNS}
+    hyp_id = 0
+    for blob_id, blob in enumerate(blobs):
+        x0, y0, x1, y1 = blob["bbox"]
+        base = {"blob_id": blob_id, "blob_area_px": blob["area"], "bbox_x0": x0, "bbox_y0": y0,
+                "bbox_x1": x1, "bbox_y1": y1, "t_lower": t_lower, "t_upper": t_upper}
+
+        def blob_only(reason: str, poly: np.ndarray, k: int = 0) -> None:
+            rows.append({**base, "hyp_id": -1, "model_id": "", "k": k,
+                         "corners_px": _corners_json(poly), **nan_pose,
+                         "distance_m": float("nan"), "roll_deg": float("nan"),
+                         "tilt_deg": float("nan"), "reproj_px": float("nan"),
+                         "kept": False, "reason": reason})
+
+        if not ks:
+            blob_only("no_model", fit_polygon(blob["points"], 3) if len(blob["points"]) >= 3 else blob["points"])
+            continue
+        if blob["area"] < p["min_blob_area_px"]:
+            blob_only("area", fit_polygon(blob["points"], ks[0]) if len(blob["points"]) >= 3 else blob["points"])
+            continue
+        polys = {k: order_like_emitter(fit_polygon(blob["points"], k)) for k in ks}
+        if p["border_margin_px"] >= 0 and truncated_by_border(polys[ks[0]], W, H, p["border_margin_px"],
+                                                                float(p["border_side_ratio"])):
+            blob_only("border", polys[ks[0]], len(polys[ks[0]]))
+            continue
+        n_before = len(rows)
+        solved: dict[tuple, tuple] = {}     # models with identical emitters share their PnP
+        for model in models:
+            k = model_k[model.id]
+            if k not in polys or len(polys[k]) != k:
+                continue
+            corners_O = np.asarray(model.emitter_corners, float)
+            for s in model_shifts[model.id]:
+                img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
+                cache_key = (corners_O.tobytes(), s)
+                if cache_key not in solved:
+                    # Of the pose solutions of this correspondence keep the one that
+                    # passes the filters, else the one closest to the image.
+                    best = None
+                    for T, reproj in solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"])):
+                        if not np.all(np.isfinite(T)):
+                            continue
+                        dist, roll, tilt = pose_angles(T)
+                        reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p, off_axis_deg(T))
+                        key = (bool(reasons), reproj)
+                        if best is None or key < best[0]:
+                            best = (key, T, reproj, dist, roll, tilt, reasons)
+                    solved[cache_key] = best
+                best = solved[cache_key]
+                if best is None:
+                    continue
+                _, T, reproj, dist, roll, tilt, reasons = best
+                rows.append({**base, "hyp_id": hyp_id, "model_id": model.id, "k": k,
+                             "corners_px": _corners_json(img), "_T": T,
+                             "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt,
+                             "reproj_px": reproj, "kept": not reasons, "reason": ";".join(reasons)})
+                hyp_id += 1
+        if len(rows) == n_before:
+            hull_poly = polys[ks[0]]
+            blob_only("hull", hull_poly, len(hull_poly))
+
+    _fill_pose_columns(rows)
+    df = pd.DataFrame(rows, columns=COLUMNS)
+    if df.empty:
+        df = pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
+    return {"candidates": df.astype({c: _dtype(c) for c in COLUMNS})}
+
+
+def _fill_pose_columns(rows: list[dict[str, Any]]) -> None:
+    """``tx … qw`` of every hypothesis row from its ``_T``, in one vectorized scipy call
+    (same convention as :func:`lampflow.transforms.pose_to_tq`: scalar-last, qw ≥ 0)."""
+    idx = [i for i, r in enumerate(rows) if "_T" in r]
+    if not idx:
+        return
+    Ts = np.stack([rows[i].pop("_T") for i in idx])
+    q = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()
+    q[q[:, 3] < 0] *= -1
+    for i, t, qi in zip(idx, Ts[:, :3, 3], q):
+        rows[i].update(zip(POSE_COLUMNS, map(float, np.concatenate([t, qi]))))
+
+
+def _dtype(col: str) -> str:
+    if col in ("blob_id", "hyp_id", "k", "bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1", "t_lower", "t_upper"):
+        return "int64"
+    if col in ("model_id", "corners_px", "reason"):
+        return "str"
+    if col == "kept":
+        return "bool"
+    return "float64"
