@@ -1,0 +1,559 @@
+"""Directional chamfer distance tensors (DT3_V, IDT3_V) and FDCM segment costs (paper §3.3).
+
+This module holds the tensor algorithms of Fast Directional Chamfer Matching
+(Liu et al., FDCM) as the paper uses them, computed over a region of interest
+(ROI) of a frame or over the whole frame, plus the orientation-smoothed variant
+that D2CO (refinement, paper §3.4) reads.
+
+API (stable; other stages rely on it)
+-------------------------------------
+``build_tensors(image, box=None, *, n_bins=60, truncate_px=30.0,
+penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
+    → :class:`DistanceTensors` for ``image[y0:y1, x0:x1]`` (``box = (x0, y0, x1, y1)``,
+    x1/y1 exclusive, frame pixels; ``None`` = whole frame).
+:class:`DistanceTensors` fields
+    ``dt3``        (N, h, w) float32 — DT3_V, px.
+    ``idt3``       (N, h, w) float32 — IDT3_V, px·px (integral of ``dt3`` along each bin's direction).
+    ``dt3_smooth`` (N, h, w) float32 or None — ``dt3`` smoothed [0.25, 0.5, 0.25] along orientation.
+    ``origin``     (x0, y0) int — frame pixel of tensor index ``[:, 0, 0]``. A frame pixel
+                   (u, v) is tensor index ``[:, v - y0, u - x0]``. Every function below that
+                   takes coordinates takes FRAME pixels and subtracts ``origin`` itself.
+    ``segments``   (S, 4) float32 — LSD segments (x0, y0, x1, y1), frame pixels.
+    ``timings_ms`` dict edge, dist, rec, integ, smth, total (the paper's Table 3 columns).
+    ``nbytes``     dict dt3, idt3, smooth (Table 4).
+``segment_costs(tensors, segs_px)``: (M, 4) frame-pixel segments → (M,) summed DT3 along
+    each segment (px·px) and (M,) segment lengths (px); FDCM cost of a template =
+    Σ costs / (Σ lengths · truncate_px) ∈ [0, 1] (:func:`template_cost`).
+``sample_tensor(tensor, origin, u, v, theta)``: bilinear in (u, v), linear-cyclic in
+    orientation (D2CO's residual lookup); off-tensor points get ``truncate_px``.
+``direction_bin(theta, n_bins)`` / ``normal_to_direction(phi)``.
+
+Orientation convention (ONE convention for the whole project)
+-------------------------------------------------------------
+Every tensor here is indexed by the **edge direction** angle θ ∈ [0, π) measured in
+the image frame (x right, y down): θ = atan2(dy, dx) mod π of the segment/edge,
+bin = floor(θ·N/π) (FDCM's convention). Bin i's centre is (i + 0.5)·π/N; IDT3
+integrates bin i along the direction of its centre. D2CO indexes its tensor by the
+*normal* angle mod π instead; since the normal is the direction turned by π/2, a
+normal angle φ maps to θ = φ − π/2 (:func:`normal_to_direction`), i.e. the bin is
+shifted by N/2 — callers holding normals convert, the tensors never change.
+
+Orientation penalty
+-------------------
+``penalty_px_per_bin`` (d): DT3(x, i) = min_j [DT_j(x) + d·circ|i − j|], in pixels of
+distance per orientation bin (FDCM: 0.5 with N = 60). D2CO states λ = 6 per radian,
+i.e. λ·π/N px per bin (0.314 with N = 60); the paper's "λ = 100" has no unit.
+The stage default is chosen by measurement (see stages/tensors.py).
+
+Implementation notes: LSD is OpenCV's; the per-bin distance transform is
+``cv2.distanceTransform`` (exact Euclidean with ``dt_mask="precise"``, the 5×5 mask
+with ``5``), run only on the bounding box of each bin's edges grown by the truncation
+radius — outside that box every pixel is farther than ``truncate_px`` from the bin's
+edges, so the truncated result is exact and empty bins cost nothing. The orientation
+recursion, directional integral images and smoothing have no library equivalent and
+are written as numba loops (pure numpy needed ~1 s for the shear+cumsum alone at
+800×600×60); they release the GIL so ROIs run in parallel threads.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numba
+import numpy as np
+
+__all__ = [
+    "DistanceTensors", "build_tensors", "detect_segments", "direction_bin",
+    "normal_to_direction", "draw_orientation_images", "distance_transforms",
+    "edge_windows", "windowed_distance_transforms",
+    "orientation_recursion", "integral_images", "smooth_orientation",
+    "minor_offsets", "segment_costs", "template_cost", "sample_tensor",
+]
+
+
+# --------------------------------------------------------------------------- angles
+def direction_bin(theta: np.ndarray | float, n_bins: int = 60) -> np.ndarray:
+    """Orientation bin of an edge direction angle ``theta`` (rad, image frame), FDCM's floor(θ·N/π)."""
+    t = np.mod(np.asarray(theta, float), np.pi)
+    return np.minimum((t * n_bins / np.pi).astype(np.int64), n_bins - 1)
+
+
+def normal_to_direction(phi: np.ndarray | float) -> np.ndarray:
+    """Edge direction angle (rad, mod π) of an edge whose normal angle is ``phi`` (D2CO's index)."""
+    return np.mod(np.asarray(phi, float) - np.pi / 2, np.pi)
+
+
+def bin_centre(n_bins: int) -> np.ndarray:
+    """(N,) direction angle of each bin's centre, rad."""
+    return (np.arange(n_bins) + 0.5) * np.pi / n_bins
+
+
+def minor_offsets(n_bins: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rasterization of each bin's direction, as in Liu's FDCM (major-axis stepping).
+
+    Returns ``x_major`` (N,) bool — True when |cos θ| ≥ |sin θ| (step along x),
+    ``slope`` (N,) — minor/major ratio (dy/dx for x-major, dx/dy for y-major), and
+    ``offsets`` (N, max(h, w)) int64 — ``round(slope · m)`` for major coordinate m.
+    The pixels of bin i's line through (m0, n0) (major, minor) are
+    ``(m, n0 + offsets[i, m] − offsets[i, m0])``.
+    """
+    x_major, slope, _ = _bin_geometry(n_bins)
+    return x_major, slope, _offsets_table(slope, max(h, w))
+
+
+# --------------------------------------------------------------------------- edges
+def detect_segments(image: np.ndarray, min_length_px: float = 0.0) -> np.ndarray:
+    """LSD line segments of a greyscale uint8 image: (S, 4) float32 (x0, y0, x1, y1), px of ``image``."""
+    lsd = cv2.createLineSegmentDetector()
+    lines = lsd.detect(np.ascontiguousarray(image))[0]
+    if lines is None:
+        return np.zeros((0, 4), np.float32)
+    segs = np.asarray(lines, np.float32).reshape(-1, 4)
+    if min_length_px > 0:
+        segs = segs[np.hypot(segs[:, 2] - segs[:, 0], segs[:, 3] - segs[:, 1]) >= min_length_px]
+    return segs
+
+
+def draw_orientation_images(segs: np.ndarray, shape: tuple[int, int], n_bins: int) -> np.ndarray:
+    """One binary image per direction bin: (N, h, w) uint8, 0 on edge pixels, 255 elsewhere.
+
+    ``segs`` are (S, 4) px of the image (x0, y0, x1, y1). Zero-valued edges are what
+    ``cv2.distanceTransform`` measures distance to.
+    """
+    h, w = shape
+    imgs = np.full((n_bins, h, w), 255, np.uint8)
+    if len(segs) == 0:
+        return imgs
+    bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n_bins)
+    shift = 4  # sub-pixel endpoints (cv2.line fixed point, 1/16 px)
+    pts = np.round(np.asarray(segs, np.float64) * (1 << shift)).astype(np.int64)
+    for (a, b, c, d), i in zip(pts, bins):
+        cv2.line(imgs[i], (int(a), int(b)), (int(c), int(d)), 0, 1, cv2.LINE_8, shift)
+    return imgs
+
+
+def distance_transforms(edge_imgs: np.ndarray, truncate_px: float, mask="precise") -> np.ndarray:
+    """Per-bin Euclidean distance to the nearest edge pixel, truncated: (N, h, w) float32, px.
+
+    Reference form over full binary images (0 = edge), as in FDCM. :func:`build_tensors`
+    uses the equivalent, faster :func:`windowed_distance_transforms`.
+    """
+    n, h, w = edge_imgs.shape
+    out = np.empty((n, h, w), np.float32)
+    msk = _dist_mask(mask)
+    for i in range(n):
+        d = _dist(edge_imgs[i], msk)
+        np.minimum(d, np.float32(truncate_px), out=out[i])
+    return out
+
+
+def _aligned_empty(shape, align: int = 64) -> np.ndarray:
+    """float32 array whose data starts on an ``align``-byte boundary.
+
+    OpenCV's exact DT rounds differently (1 ulp) in its SIMD body and scalar head, and
+    where the head ends depends on the output address: with an aligned destination
+    the result depends on the input only (measured: repeated calls otherwise differ).
+    """
+    n = int(np.prod(shape))
+    buf = np.empty(n + align // 4, np.float32)
+    off = (-buf.ctypes.data % align) // 4
+    return buf[off:off + n].reshape(shape)
+
+
+def _dist(img: np.ndarray, msk: int) -> np.ndarray:
+    return cv2.distanceTransform(img, cv2.DIST_L2, msk, dst=_aligned_empty(img.shape))
+
+
+def _dist_mask(mask) -> int:
+    return cv2.DIST_MASK_PRECISE if mask in ("precise", 0, "0") else int(mask)
+
+
+def edge_windows(segs: np.ndarray, shape: tuple[int, int], n_bins: int, truncate_px: float):
+    """Group each bin's segments into windows whose truncate-grown boxes are disjoint.
+
+    A pixel outside every window of bin i is farther than ``truncate_px`` from all of
+    bin i's edges, and a pixel inside a window is farther than ``truncate_px`` from
+    the edges of the bin's other windows; so the truncated DT of each window drawn
+    alone, with ``truncate_px`` elsewhere, equals the truncated DT of the whole image.
+    Returns a list of ``(bin, (x0, y0, x1, y1), binary window uint8 0 = edge)``.
+    """
+    h, w = shape
+    out = []
+    if len(segs) == 0:
+        return out
+    r = int(math.ceil(truncate_px)) + 2
+    bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n_bins)
+    lo = np.floor(np.minimum(segs[:, :2], segs[:, 2:])).astype(np.int64) - r
+    hi = np.ceil(np.maximum(segs[:, :2], segs[:, 2:])).astype(np.int64) + r + 1
+    boxes = np.concatenate([np.maximum(lo, 0), np.minimum(hi, [w, h])], axis=1)
+    shift = 4  # sub-pixel endpoints (cv2.line fixed point, 1/16 px)
+    for b in np.unique(bins):
+        idx = np.nonzero(bins == b)[0]
+        groups = [([int(k)], boxes[k].copy()) for k in idx]
+        merged = True
+        while merged:  # few segments per bin: quadratic merging is cheap
+            merged = False
+            for a in range(len(groups)):
+                for c in range(a + 1, len(groups)):
+                    A, C = groups[a][1], groups[c][1]
+                    if A[0] < C[2] and C[0] < A[2] and A[1] < C[3] and C[1] < A[3]:
+                        groups[a] = (groups[a][0] + groups[c][0],
+                                     np.concatenate([np.minimum(A[:2], C[:2]), np.maximum(A[2:], C[2:])]))
+                        del groups[c]
+                        merged = True
+                        break
+                if merged:
+                    break
+        for members, (x0, y0, x1, y1) in groups:
+            win = np.full((y1 - y0, x1 - x0), 255, np.uint8)
+            pts = np.round((segs[members].astype(np.float64) - [x0, y0, x0, y0]) * (1 << shift)).astype(np.int64)
+            for a_, b_, c_, d_ in pts:
+                cv2.line(win, (int(a_), int(b_)), (int(c_), int(d_)), 0, 1, cv2.LINE_8, shift)
+            out.append((int(b), (int(x0), int(y0), int(x1), int(y1)), win))
+    return out
+
+
+def windowed_distance_transforms(windows, shape, n_bins: int, truncate_px: float,
+                                 mask="precise") -> np.ndarray:
+    """Truncated per-bin DT from :func:`edge_windows`: (N, h, w) float32, px."""
+    h, w = shape
+    out = np.full((n_bins, h, w), np.float32(truncate_px), np.float32)
+    msk = _dist_mask(mask)
+    for b, (x0, y0, x1, y1), win in windows:
+        d = _dist(win, msk)
+        np.minimum(d, np.float32(truncate_px), out=out[b, y0:y1, x0:x1])
+    return out
+
+
+# --------------------------------------------------------------------------- numba kernels
+@numba.njit(cache=True, nogil=True)
+def _recursion_kernel(dt, d):
+    n, h, w = dt.shape
+    steps = n + n // 2  # 1.5 cycles each way (FDCM)
+    for y in range(h):
+        for k in range(1, steps + 1):  # forward: i gets i-1
+            i = k % n
+            j = (k - 1) % n
+            for x in range(w):
+                dt[i, y, x] = min(dt[i, y, x], dt[j, y, x] + d)
+        for k in range(steps, 0, -1):  # backward: i gets i+1
+            i = (k - 1) % n
+            j = k % n
+            for x in range(w):
+                dt[i, y, x] = min(dt[i, y, x], dt[j, y, x] + d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _integral_kernel(dt3, x_major, offsets, out):
+    # Loops keep x innermost (contiguous memory) for every bin: x-major lines step
+    # one row per column at most, so rows are visited in the order that makes the
+    # predecessor (x-1, y-dy) already final (ascending rows for dy >= 0, else descending).
+    n, h, w = dt3.shape
+    for i in range(n):
+        if x_major[i]:
+            ascending = offsets[i, w - 1] >= 0
+            for r in range(h):
+                y = r if ascending else h - 1 - r
+                out[i, y, 0] = dt3[i, y, 0]
+                for x in range(1, w):
+                    yp = y - (offsets[i, x] - offsets[i, x - 1])
+                    if 0 <= yp < h:
+                        out[i, y, x] = dt3[i, y, x] + out[i, yp, x - 1]
+                    else:
+                        out[i, y, x] = dt3[i, y, x]
+        else:
+            for x in range(w):
+                out[i, 0, x] = dt3[i, 0, x]
+            for y in range(1, h):
+                dx = offsets[i, y] - offsets[i, y - 1]
+                for x in range(w):
+                    xp = x - dx
+                    if 0 <= xp < w:
+                        out[i, y, x] = dt3[i, y, x] + out[i, y - 1, xp]
+                    else:
+                        out[i, y, x] = dt3[i, y, x]
+
+
+@numba.njit(cache=True, nogil=True)
+def _smooth_kernel(dt3, out):
+    n, m = dt3.shape  # (N, h*w)
+    for i in range(n):
+        a = (i - 1) % n
+        b = (i + 1) % n
+        for p in range(m):
+            out[i, p] = np.float32(0.25) * (dt3[a, p] + dt3[b, p]) + np.float32(0.5) * dt3[i, p]
+
+
+@numba.njit(cache=True, nogil=True)
+def _offset(slope, m):
+    return int(math.floor(slope * m + 0.5))
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_costs_kernel(idt3, segs, bins, x_major, slope, truncate, costs, lengths):
+    n, h, w = idt3.shape
+    for k in range(segs.shape[0]):
+        i = bins[k]
+        xm = x_major[i]
+        s = slope[i]
+        if xm:
+            ma, na, mb, nb = segs[k, 0], segs[k, 1], segs[k, 2], segs[k, 3]
+            size_m, size_n = w, h
+        else:
+            ma, na, mb, nb = segs[k, 1], segs[k, 0], segs[k, 3], segs[k, 2]
+            size_m, size_n = h, w
+        if mb < ma:  # walk in increasing major coordinate
+            ma, na, mb, nb = mb, nb, ma, na
+        m0 = int(math.floor(ma + 0.5))
+        n0 = int(math.floor(na + 0.5))
+        m1 = int(math.floor(mb + 0.5))
+        npix = m1 - m0  # the rasterized line's pixels with major coordinate in (m0, m1]
+        arc = math.sqrt(1.0 + s * s)
+        lengths[k] = npix * arc
+        if npix <= 0:
+            costs[k] = 0.0
+            continue
+        base = n0 - _offset(s, m0)  # minor(m) = base + offset(m), monotone in m
+        lo = max(m0 + 1, 0)
+        hi = min(m1, size_m - 1)
+        while lo <= hi and not (0 <= base + _offset(s, lo) < size_n):
+            lo += 1
+        while hi >= lo and not (0 <= base + _offset(s, hi) < size_n):
+            hi -= 1
+        if hi < lo:
+            costs[k] = npix * truncate * arc
+            continue
+        nh = base + _offset(s, hi)
+        top = idt3[i, nh, hi] if xm else idt3[i, hi, nh]
+        bot = 0.0
+        if lo - 1 >= 0:
+            nl = base + _offset(s, lo - 1)
+            if 0 <= nl < size_n:  # else the line enters the tensor at lo: integral starts at 0
+                bot = idt3[i, nl, lo - 1] if xm else idt3[i, lo - 1, nl]
+        inside = hi - lo + 1
+        costs[k] = (top - bot + (npix - inside) * truncate) * arc
+
+
+@numba.njit(cache=True, nogil=True)
+def _offsets_table(slope, size):
+    n = slope.shape[0]
+    out = np.empty((n, size), np.int64)
+    for i in range(n):
+        for m in range(size):
+            out[i, m] = _offset(slope[i], m)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_kernel(t, u, v, c, truncate, out):
+    n, h, w = t.shape
+    for k in range(u.shape[0]):
+        x = u[k]
+        y = v[k]
+        if not (0.0 <= x <= w - 1 and 0.0 <= y <= h - 1):
+            out[k] = truncate
+            continue
+        x0 = min(int(math.floor(x)), w - 2) if w > 1 else 0
+        y0 = min(int(math.floor(y)), h - 2) if h > 1 else 0
+        fx = x - x0
+        fy = y - y0
+        x1 = min(x0 + 1, w - 1)
+        y1 = min(y0 + 1, h - 1)
+        ci = math.floor(c[k])
+        fc = c[k] - ci
+        acc = 0.0
+        for dz in range(2):
+            i = int(ci + dz) % n
+            wz = fc if dz == 1 else 1.0 - fc
+            val = ((1 - fx) * (1 - fy) * t[i, y0, x0] + fx * (1 - fy) * t[i, y0, x1]
+                   + (1 - fx) * fy * t[i, y1, x0] + fx * fy * t[i, y1, x1])
+            acc += wz * val
+        out[k] = acc
+
+
+# --------------------------------------------------------------------------- tensor steps
+def orientation_recursion(dt: np.ndarray, penalty_px_per_bin: float) -> np.ndarray:
+    """DT3(x, i) = min_j [DT_j(x) + d·circ|i − j|] (Liu's FDCM), in place on a float32 copy.
+
+    Circular forward and backward passes of 1.5 cycles each (exact for the
+    circular L1 penalty). ``penalty_px_per_bin`` = d, px per bin. Returns (N, h, w) float32.
+    """
+    out = np.array(dt, np.float32, copy=True, order="C")
+    _recursion_kernel(out, np.float32(penalty_px_per_bin))
+    return out
+
+
+def integral_images(dt3: np.ndarray) -> np.ndarray:
+    """IDT3: per bin, the cumulative sum of ``dt3`` along the bin's (centre) direction.
+
+    Major-axis stepping with rounded minor offsets (:func:`minor_offsets`); the sum
+    starts where the rasterized line enters the tensor. (N, h, w) float32, px².
+    """
+    n, h, w = dt3.shape
+    x_major, _, offsets = minor_offsets(n, h, w)
+    out = np.empty((n, h, w), np.float32)
+    _integral_kernel(np.ascontiguousarray(dt3, np.float32), x_major, offsets, out)
+    return out
+
+
+def smooth_orientation(dt3: np.ndarray) -> np.ndarray:
+    """D2CO's optional tensor smoothing: kernel [0.25, 0.5, 0.25] along orientation (cyclic)."""
+    n = dt3.shape[0]
+    out = np.empty(dt3.shape, np.float32)
+    _smooth_kernel(np.ascontiguousarray(dt3, np.float32).reshape(n, -1), out.reshape(n, -1))
+    return out
+
+
+@dataclass
+class DistanceTensors:
+    """DT3_V / IDT3_V of one ROI (or a whole frame); see the module docstring for the conventions."""
+
+    dt3: np.ndarray
+    idt3: np.ndarray
+    dt3_smooth: np.ndarray | None
+    origin: tuple[int, int]
+    truncate_px: float
+    penalty_px_per_bin: float
+    segments: np.ndarray
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def n_bins(self) -> int:
+        return int(self.dt3.shape[0])
+
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1) frame pixels covered, x1/y1 exclusive."""
+        x0, y0 = self.origin
+        return (x0, y0, x0 + self.dt3.shape[2], y0 + self.dt3.shape[1])
+
+    @property
+    def nbytes(self) -> dict:
+        return {"dt3": int(self.dt3.nbytes), "idt3": int(self.idt3.nbytes),
+                "smooth": int(self.dt3_smooth.nbytes) if self.dt3_smooth is not None else 0}
+
+
+def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = None, *,
+                  n_bins: int = 60, truncate_px: float = 30.0, penalty_px_per_bin: float = 0.5,
+                  dt_mask="precise", smooth: bool = True,
+                  min_segment_px: float = 0.0) -> DistanceTensors:
+    """Edges → per-bin DT → DT3_V → IDT3_V (→ smoothed DT3 for D2CO) over ``box`` of ``image``.
+
+    Paper §3.3 steps (i)–(v), FDCM (Liu et al.). Parameters
+    ----------
+    image : (H, W) uint8 greyscale frame.
+    box : (x0, y0, x1, y1) frame pixels, x1/y1 exclusive, clipped to the image; None = whole frame.
+    n_bins : N orientation bins over [0, π).
+    truncate_px : per-bin DT truncation, px (applied before the recursion).
+    penalty_px_per_bin : orientation penalty d, px per bin.
+    dt_mask : "precise" (exact Euclidean) or 3/5 (OpenCV chamfer masks; D2CO uses 5).
+    smooth : also compute ``dt3_smooth``.
+    min_segment_px : LSD segments shorter than this are ignored, px.
+    """
+    H, W = image.shape[:2]
+    if box is None:
+        box = (0, 0, W, H)
+    x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+    x1, y1 = min(int(box[2]), W), min(int(box[3]), H)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty box {box} for a {W}×{H} image")
+    t = [time.perf_counter()]
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+    segs = detect_segments(crop, min_segment_px)
+    windows = edge_windows(segs, crop.shape, n_bins, truncate_px)
+    t.append(time.perf_counter())
+    dt = windowed_distance_transforms(windows, crop.shape, n_bins, truncate_px, dt_mask)
+    t.append(time.perf_counter())
+    _recursion_kernel(dt, np.float32(penalty_px_per_bin))  # dt is ours: in place
+    dt3 = dt
+    t.append(time.perf_counter())
+    idt3 = integral_images(dt3)
+    t.append(time.perf_counter())
+    dt3s = smooth_orientation(dt3) if smooth else None
+    t.append(time.perf_counter())
+    names = ("edge", "dist", "rec", "integ", "smth")
+    timings = {k: 1e3 * (b - a) for k, a, b in zip(names, t[:-1], t[1:])}
+    timings["total"] = 1e3 * (t[-1] - t[0])
+    segs_frame = segs + np.array([x0, y0, x0, y0], np.float32)
+    return DistanceTensors(dt3=dt3, idt3=idt3, dt3_smooth=dt3s, origin=(x0, y0),
+                           truncate_px=float(truncate_px),
+                           penalty_px_per_bin=float(penalty_px_per_bin),
+                           segments=segs_frame, timings_ms=timings)
+
+
+# --------------------------------------------------------------------------- lookups
+def segment_costs(tensors: DistanceTensors | tuple, segs_px: np.ndarray,
+                  bins: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """FDCM cost of line segments from IDT3_V: two lookups per segment, O(segments).
+
+    Parameters
+    ----------
+    tensors : :class:`DistanceTensors`, or a tuple ``(idt3, origin, truncate_px)``.
+    segs_px : (M, 4) segments (x0, y0, x1, y1) in FRAME pixels.
+    bins : (M,) direction bins; default: the bin of each segment's direction.
+
+    Returns
+    -------
+    costs : (M,) Σ DT3 along each segment's rasterized line, times the arc-length
+        factor √(1 + slope²), px². The line is bin i's rasterized line through the
+        rounded start point, over the major-axis range (m0, m1] of the segment;
+        pixels off the tensor cost ``truncate_px`` each.
+    lengths : (M,) the same pixel count times the arc-length factor, px.
+    """
+    if isinstance(tensors, DistanceTensors):
+        idt3, origin, trunc = tensors.idt3, tensors.origin, tensors.truncate_px
+    else:
+        idt3, origin, trunc = tensors
+    n = idt3.shape[0]
+    segs = np.asarray(segs_px, np.float64).reshape(-1, 4) - np.array(
+        [origin[0], origin[1], origin[0], origin[1]], np.float64)
+    if bins is None:
+        bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n)
+    x_major, slope, _ = _bin_geometry(n)
+    costs = np.empty(len(segs))
+    lengths = np.empty(len(segs))
+    _segment_costs_kernel(idt3, segs, np.asarray(bins, np.int64), x_major, slope,
+                          float(trunc), costs, lengths)
+    return costs, lengths
+
+
+_GEOMETRY: dict[int, tuple[np.ndarray, np.ndarray, None]] = {}
+
+
+def _bin_geometry(n: int):
+    # Immutable per-N constants (a pure cache, not state that changes results).
+    g = _GEOMETRY.get(n)
+    if g is None:
+        th = bin_centre(n)
+        c, s = np.cos(th), np.sin(th)
+        x_major = np.abs(c) >= np.abs(s)
+        slope = np.where(x_major, s / np.where(x_major, c, 1.0), c / np.where(x_major, 1.0, s))
+        g = _GEOMETRY[n] = (x_major, slope, None)
+    return g
+
+
+def template_cost(costs: np.ndarray, lengths: np.ndarray, truncate_px: float) -> float:
+    """FDCM template cost Σ costs / (Σ lengths · truncate_px) ∈ [0, 1] (1 = nothing matches)."""
+    total = float(np.sum(lengths))
+    if total <= 0:
+        return 1.0
+    return float(np.sum(costs)) / (total * truncate_px)
+
+
+def sample_tensor(tensor: np.ndarray, origin: tuple[int, int], u: np.ndarray, v: np.ndarray,
+                  theta: np.ndarray, truncate_px: float = 30.0) -> np.ndarray:
+    """Value of a (N, h, w) tensor at frame pixels (u, v) and edge DIRECTION angle ``theta`` (rad).
+
+    Bilinear in (u, v), linear and cyclic in orientation between bin centres
+    (D2CO's residual). Points outside the tensor get ``truncate_px``. For a normal
+    angle φ pass ``normal_to_direction(φ)``.
+    """
+    n = tensor.shape[0]
+    u = np.asarray(u, np.float64).ravel() - origin[0]
+    v = np.asarray(v, np.float64).ravel() - origin[1]
+    c = np.mod(np.asarray(theta, np.float64).ravel(), np.pi) * n / np.pi - 0.5
+    out = np.empty(len(u))
+    _sample_kernel(np.ascontiguousarray(tensor, np.float32), u, v, c, float(truncate_px), out)
+    return out

@@ -1,0 +1,299 @@
+"""Stage ``tensors``: DT3_V / IDT3_V over regions of interest of a frame (paper §3.3).
+
+The paper's headline speed result: the directional distance tensors are computed only
+over small regions of interest (ROIs) around the pose candidates, not over the whole
+frame (paper Tables 3 and 4). The tensor algorithms live in :mod:`lampflow.chamfer`;
+this stage decides where to compute them.
+
+ROI of a blob: for every kept hypothesis of the blob (``candidates`` rows with
+``kept``; one per model and corner ordering, pose ``T_C_O`` from PnP), the visible
+template edges (template DB, ``lampflow.templatedb.nearest_views``) of the
+``view_neighbours`` viewpoints nearest to the hypothesis' line of sight, projected
+with the hypothesis pose; the ROI is the union of their bounding boxes grown by
+``roi_margin_px`` (≥ the selection's translation search radius, plus room for the
+distance transform to see edges just outside the template), its origin moved down to
+a multiple of 5 px (``ROI_ALIGN_PX``: LSD's 0.8 resampling grid), clipped to the frame.
+A hypothesis is dropped — and listed in the root attrs ``dropped`` with its reason —
+when its template has no segment in front of the camera (``empty_template``) or its
+projected template box does not meet the frame (``off_image``).
+
+Overlapping ROIs of one frame are merged into their bounding box when that box has
+no more pixels than the two ROIs computed separately (``merge_rois: auto``; ``never``
+/ ``always`` for measurement) — the tensor time is proportional to the pixels, so
+this rule never costs more pixels than keeping both. ROIs are computed in a thread
+pool of ``parallel_rois`` workers (the paper's PAR column); each ROI is independent
+and deterministic, so the results do not depend on the number of workers.
+
+Orientation convention: edge DIRECTION angle, bin = floor(θ·N/π), see
+:mod:`lampflow.chamfer` (D2CO users convert normals with ``normal_to_direction``).
+
+Outputs (docs/CONTRACTS.md §4 "tensors")
+----------------------------------------
+``rois`` (parquet), one row per ROI:
+
+=============== ====== ====================================================================
+roi_id          int    index i of ``roi_{i}`` in ``tensors``
+x0, y0, x1, y1  int    box in frame px, x1/y1 exclusive; tensor index [:, v-y0, u-x0]
+blob_ids        str    JSON list of the candidate blob ids it serves
+hyp_ids         str    JSON list of the kept hypothesis ids it serves (extra column)
+n_segments      int    LSD segments found in the ROI
+edge_ms …       float  sub-step times (ms): edge, dist, rec, integ, smth, total — Table 3
+bytes_*         int    bytes of dt3, idt3, dt3_smooth (float32) — Table 4
+=============== ====== ====================================================================
+
+``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) float32 px, ``roi_{i}/idt3``
+(N,h,w) float32 px² (same shape: IDT3 of bin i at a pixel integrates along bin i's
+rasterized line up to and including that pixel, from where the line enters the ROI),
+``roi_{i}/dt3_smooth`` (N,h,w) float32; attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
+``origin`` [x0,y0], ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``; root attrs:
+``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``orientation`` (the convention,
+in words), ``dropped`` ({hyp_id: reason}).
+"""
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from lampflow import chamfer
+from lampflow.artifacts import ArrayTree, to_jsonable
+from lampflow.templatedb import nearest_views, view_slice
+from lampflow.transforms import pose_from_row
+
+DEFAULT_PARAMS: dict[str, Any] = {
+    "n_bins": 60,
+    "truncate_px": 30.0,
+    "penalty_px_per_bin": 0.5,
+    "dt_mask": "precise",
+    "min_segment_px": 0.0,
+    "roi_margin_px": 16,
+    "view_neighbours": 4,
+    "merge_rois": "auto",
+    "parallel_rois": 2,
+}
+
+ROI_COLUMNS = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments",
+               "edge_ms", "dist_ms", "rec_ms", "integ_ms", "smth_ms", "total_ms",
+               "bytes_dt3", "bytes_idt3", "bytes_smooth"]
+
+ORIENTATION = ("index i = floor(theta*N/pi) of the edge DIRECTION angle theta in [0, pi), "
+               "image frame (x right, y down); normals: theta = phi - pi/2")
+
+
+def project_template(camera, T_C_O: np.ndarray, segments_O: np.ndarray) -> np.ndarray:
+    """Project (S, 6) template segments (frame O, m) with ``T_C_O``: (S', 4) frame px.
+
+    Segments with an end at or behind the camera plane (z ≤ 1 cm) are left out.
+    """
+    seg = np.asarray(segments_O, np.float64).reshape(-1, 6)
+    if len(seg) == 0:
+        return np.zeros((0, 4))
+    pts = seg.reshape(-1, 3)
+    z = pts @ T_C_O[2, :3] + T_C_O[2, 3]
+    front = (z.reshape(-1, 2) > 0.01).all(axis=1)
+    if not front.any():
+        return np.zeros((0, 4))
+    uv = camera.project(T_C_O, seg[front].reshape(-1, 3))
+    return uv.reshape(-1, 4)
+
+
+def kept_hypotheses(candidates: pd.DataFrame) -> pd.DataFrame:
+    """The candidate rows that go on to the tensors (``kept`` and with a model)."""
+    if candidates is None or len(candidates) == 0:
+        return candidates.iloc[0:0] if candidates is not None else pd.DataFrame()
+    m = candidates["kept"].astype(bool) & (candidates["model_id"].astype(str) != "")
+    return candidates[m]
+
+
+def hypothesis_boxes(camera, candidates: pd.DataFrame, templates: ArrayTree,
+                     view_neighbours: int) -> tuple[dict[int, tuple], dict[int, str]]:
+    """Projected-template bounding box (x0, y0, x1, y1) px of each kept hypothesis.
+
+    Returns ``(boxes {hyp_id: box (unclipped, floats)}, dropped {hyp_id: reason})``.
+    """
+    boxes, dropped = {}, {}
+    models = set(templates.attrs.get("", {}).get("models", []))
+    W, H = camera.width, camera.height
+    for row in kept_hypotheses(candidates).itertuples(index=False):
+        hyp = int(row.hyp_id)
+        if row.model_id not in models:
+            dropped[hyp] = "unknown_model"
+            continue
+        T = pose_from_row(row._asdict())
+        db_model = templates.subtree(f"models/{row.model_id}")
+        views, _ = nearest_views(db_model, T, k=view_neighbours)
+        uv = [project_template(camera, T, view_slice(db_model, int(v), "segments")) for v in views]
+        uv = np.concatenate(uv) if uv else np.zeros((0, 4))
+        uv = uv[np.isfinite(uv).all(axis=1)].reshape(-1, 2)
+        if len(uv) == 0:
+            dropped[hyp] = "empty_template"
+            continue
+        x0, y0 = uv.min(axis=0)
+        x1, y1 = uv.max(axis=0)
+        if x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
+            dropped[hyp] = "off_image"
+            continue
+        boxes[hyp] = (float(x0), float(y0), float(x1), float(y1))
+    return boxes, dropped
+
+
+#: ROI origins are multiples of this (px): OpenCV's LSD first resamples the image by
+#: 0.8 = 4/5, so an origin on a multiple of 5 px puts the ROI's resampling grid on
+#: the whole frame's — the segments found inside an ROI then do not depend on where
+#: the ROI starts (measured on a rendered frame: away from the ROI border 100 % of the
+#: ROI's segments equal the whole frame's with aligned origins, 0–57 % otherwise).
+ROI_ALIGN_PX = 5
+
+
+def _snap(v: int) -> int:
+    return (int(v) // ROI_ALIGN_PX) * ROI_ALIGN_PX
+
+
+def _area(b) -> int:
+    return max(b[2] - b[0], 0) * max(b[3] - b[1], 0)
+
+
+def _union(a, b):
+    return (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def merge_boxes(rois: list[dict], mode: str = "auto") -> list[dict]:
+    """Merge overlapping ROIs (dicts with ``box``, ``blob_ids``, ``hyp_ids``) per ``mode``.
+
+    ``auto``: merge two overlapping ROIs when their bounding box has no more pixels
+    than the two separately; ``always``: merge every overlapping pair; ``never``.
+    Repeats until stable; output ordered by (y0, x0).
+    """
+    rois = [dict(r) for r in rois]
+    if mode != "never":
+        changed = True
+        while changed:
+            changed = False
+            for i in range(len(rois)):
+                for j in range(i + 1, len(rois)):
+                    a, b = rois[i]["box"], rois[j]["box"]
+                    if not _overlap(a, b):
+                        continue
+                    u = _union(a, b)
+                    if mode == "always" or _area(u) <= _area(a) + _area(b):
+                        rois[i] = {"box": u, "blob_ids": sorted(set(rois[i]["blob_ids"]) | set(rois[j]["blob_ids"])),
+                                   "hyp_ids": sorted(set(rois[i]["hyp_ids"]) | set(rois[j]["hyp_ids"]))}
+                        del rois[j]
+                        changed = True
+                        break
+                if changed:
+                    break
+    return sorted(rois, key=lambda r: (r["box"][1], r["box"][0], r["box"][2], r["box"][3]))
+
+
+def plan_rois(camera, candidates: pd.DataFrame, templates: ArrayTree, params: dict) -> tuple[list[dict], dict]:
+    """ROIs of a frame: per blob the union of its hypotheses' boxes + margin, clipped, merged."""
+    p = {**DEFAULT_PARAMS, **(params or {})}
+    boxes, dropped = hypothesis_boxes(camera, candidates, templates, int(p["view_neighbours"]))
+    kept = kept_hypotheses(candidates)
+    margin = int(p["roi_margin_px"])
+    W, H = camera.width, camera.height
+    per_blob: dict[int, dict] = {}
+    for row in kept.itertuples(index=False):
+        hyp = int(row.hyp_id)
+        if hyp not in boxes:
+            continue
+        x0, y0, x1, y1 = boxes[hyp]
+        b = (int(np.floor(x0)) - margin, int(np.floor(y0)) - margin,
+             int(np.ceil(x1)) + 1 + margin, int(np.ceil(y1)) + 1 + margin)
+        b = (max(_snap(b[0]), 0), max(_snap(b[1]), 0), min(b[2], W), min(b[3], H))
+        blob = int(row.blob_id)
+        if blob in per_blob:
+            r = per_blob[blob]
+            r["box"] = _union(r["box"], b)
+            r["hyp_ids"].append(hyp)
+        else:
+            per_blob[blob] = {"box": b, "blob_ids": [blob], "hyp_ids": [hyp]}
+    rois = [r for r in per_blob.values() if _area(r["box"]) > 0]
+    return merge_boxes(rois, str(p["merge_rois"])), dropped
+
+
+def tensor_options(params: dict) -> dict:
+    """Keyword arguments of :func:`lampflow.chamfer.build_tensors` from the stage params."""
+    p = {**DEFAULT_PARAMS, **(params or {})}
+    return {"n_bins": int(p["n_bins"]), "truncate_px": float(p["truncate_px"]),
+            "penalty_px_per_bin": float(p["penalty_px_per_bin"]), "dt_mask": p["dt_mask"],
+            "min_segment_px": float(p["min_segment_px"])}
+
+
+def build_roi_tensors(frame: np.ndarray, boxes: list[tuple], params: dict,
+                      workers: int = 1) -> list[chamfer.DistanceTensors]:
+    """:func:`lampflow.chamfer.build_tensors` of each box, in a thread pool of ``workers``."""
+    opts = tensor_options(params)
+    if workers <= 1 or len(boxes) <= 1:
+        return [chamfer.build_tensors(frame, b, **opts) for b in boxes]
+    with ThreadPoolExecutor(max_workers=int(workers)) as pool:  # kernels release the GIL
+        return list(pool.map(lambda b: chamfer.build_tensors(frame, b, **opts), boxes))
+
+
+def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templates: ArrayTree,
+                    params: dict) -> dict[str, Any]:
+    """Per-frame stage: ROIs of the kept candidates and their DT3_V / IDT3_V (paper §3.3).
+
+    Parameters
+    ----------
+    frame : (H, W) uint8 greyscale frame.
+    camera : :class:`lampflow.camera.Camera` of the frame.
+    candidates : this frame's ``candidates`` table (docs/CONTRACTS.md §4).
+    templates : the template DB (``templates.db``).
+    params : ``n_bins``, ``truncate_px`` (px), ``penalty_px_per_bin`` (px per bin),
+        ``dt_mask``, ``min_segment_px`` (px), ``roi_margin_px`` (px),
+        ``view_neighbours`` (views), ``merge_rois`` (auto|never|always),
+        ``parallel_rois`` (threads).
+
+    Returns
+    -------
+    ``{"rois": DataFrame, "tensors": ArrayTree}`` as in the module docstring.
+    """
+    p = {**DEFAULT_PARAMS, **(params or {})}
+    rois, dropped = plan_rois(camera, candidates, templates, p)
+    results = build_roi_tensors(frame, [r["box"] for r in rois], p, int(p["parallel_rois"]))
+    tree = ArrayTree()
+    tree.attrs[""] = to_jsonable({"n_bins": int(p["n_bins"]), "truncate_px": float(p["truncate_px"]),
+                                  "penalty_px_per_bin": float(p["penalty_px_per_bin"]),
+                                  "orientation": ORIENTATION,
+                                  "dropped": {str(k): v for k, v in sorted(dropped.items())}})
+    rows = []
+    for i, (roi, T) in enumerate(zip(rois, results)):
+        g = f"roi_{i}"
+        tree[f"{g}/dt3"] = T.dt3
+        tree[f"{g}/idt3"] = T.idt3
+        tree[f"{g}/dt3_smooth"] = T.dt3_smooth
+        tree.attrs[g] = to_jsonable({"box": list(T.box), "origin": list(T.origin), "n_bins": T.n_bins,
+                                     "truncate_px": T.truncate_px,
+                                     "penalty_px_per_bin": T.penalty_px_per_bin})
+        x0, y0, x1, y1 = T.box
+        tm, nb = T.timings_ms, T.nbytes
+        rows.append({"roi_id": i, "x0": x0, "y0": y0, "x1": x1, "y1": y1,
+                     "blob_ids": json.dumps(roi["blob_ids"]), "hyp_ids": json.dumps(roi["hyp_ids"]),
+                     "n_segments": int(len(T.segments)),
+                     **{f"{k}_ms": float(tm[k]) for k in ("edge", "dist", "rec", "integ", "smth", "total")},
+                     "bytes_dt3": nb["dt3"], "bytes_idt3": nb["idt3"], "bytes_smooth": nb["smooth"]})
+    df = pd.DataFrame(rows, columns=ROI_COLUMNS)
+    ints = ["roi_id", "x0", "y0", "x1", "y1", "n_segments", "bytes_dt3", "bytes_idt3", "bytes_smooth"]
+    df = df.astype({**{c: "int64" for c in ints}, **{c: "float64" for c in ROI_COLUMNS if c.endswith("_ms")},
+                    "blob_ids": "str", "hyp_ids": "str"})
+    return {"rois": df, "tensors": tree}
+
+
+def roi_tensors(tensors: ArrayTree, roi_id: int) -> chamfer.DistanceTensors:
+    """Rebuild the :class:`lampflow.chamfer.DistanceTensors` of ``roi_{roi_id}`` from the artifact."""
+    g = f"roi_{int(roi_id)}"
+    a = tensors.attrs.get(g, {})
+    return chamfer.DistanceTensors(
+        dt3=np.asarray(tensors[f"{g}/dt3"]), idt3=np.asarray(tensors[f"{g}/idt3"]),
+        dt3_smooth=np.asarray(tensors[f"{g}/dt3_smooth"]) if f"{g}/dt3_smooth" in tensors else None,
+        origin=tuple(int(v) for v in a["origin"]), truncate_px=float(a["truncate_px"]),
+        penalty_px_per_bin=float(a["penalty_px_per_bin"]), segments=np.zeros((0, 4), np.float32))

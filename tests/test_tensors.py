@@ -1,0 +1,158 @@
+"""Tests of stages/tensors.py on rendered frames of catalogue lamps with known poses.
+
+Frames are rendered with lampflow.render's z-buffer (no GL needed): lamp faces flat
+shaded by their normal, the emitting surface bright, a uniform ceiling behind, mild
+blur and sensor noise. The helpers are shared with tests/test_selection.py.
+"""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from lampflow import render
+from lampflow.camera import Camera
+from lampflow.catalogue import load_catalogue
+from lampflow.transforms import invert, make_pose, pose_to_row
+from lampflow.stages.candidates import detect_candidates
+from lampflow.stages.templates import build_templates
+from lampflow.stages import tensors as tstage
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMERA = Camera(K=np.array([[600.0, 0, 399.5], [0, 600.0, 299.5], [0, 0, 1]]), width=800, height=600)
+R_W_O = np.diag([1.0, -1.0, -1.0])  # lamp frame O: +z down (emission), x along the long side
+
+
+def upright_T_W_C(target_W, cam_W):
+    """Camera at ``cam_W`` looking at ``target_W`` with image rows horizontal (OpenCV axes)."""
+    z = np.asarray(target_W, float) - cam_W
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    return make_pose(np.c_[x, np.cross(z, x), z], cam_W)
+
+
+def lamp_pose(cam_W, lamp_W=(0.0, 0.0, 2.5), look_at=None):
+    """``T_C_O`` of a ceiling lamp at ``lamp_W`` seen by an upright camera at ``cam_W``."""
+    lamp_W = np.asarray(lamp_W, float)
+    T_W_C = upright_T_W_C(lamp_W if look_at is None else np.asarray(look_at, float), np.asarray(cam_W, float))
+    return invert(T_W_C) @ make_pose(R_W_O, lamp_W)
+
+
+def render_lamps(lamps, camera=CAMERA, seed=0):
+    """Greyscale frame of ``[(LampModel, T_C_O), …]``."""
+    verts, faces, shade, base = [], [], [], 0
+    light = np.array([0.3, -0.5, -0.8]) / np.linalg.norm([0.3, -0.5, -0.8])
+    for model, T_C_O in lamps:
+        m = model.mesh
+        verts.append(m.vertices @ T_C_O[:3, :3].T + T_C_O[:3, 3])
+        faces.append(m.faces + base)
+        base += len(m.vertices)
+        s = 50 + 140 * np.abs((m.face_normals @ T_C_O[:3, :3].T) @ light)
+        c, ec = m.triangles_center, np.abs(np.asarray(model.emitter_corners))
+        emit = ((c[:, 2] <= 1e-4) & (c[:, 2] > -0.09) & (m.face_normals[:, 2] > 0.5)
+                & (np.abs(c[:, 0]) <= ec[:, 0].max() + 1e-6) & (np.abs(c[:, 1]) <= ec[:, 1].max() + 1e-6))
+        s[emit] = 252
+        shade.append(s)
+    depth, fidx = render.zbuffer(np.vstack(verts), np.vstack(faces), camera, np.eye(4))
+    shade = np.concatenate(shade)
+    img = np.full(depth.shape, 120.0)
+    img[fidx >= 0] = shade[fidx[fidx >= 0]]
+    img = cv2.GaussianBlur(img, (0, 0), 0.8) + np.random.default_rng(seed).normal(0, 2.0, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="session")
+def catalogue():
+    return load_catalogue(ROOT / "catalogue" / "lamps.yaml")[0]
+
+
+@pytest.fixture(scope="session")
+def templates(catalogue):
+    # coarse view grid to keep the suite fast; the stage default is finer
+    return build_templates(catalogue, {"view_step_deg": 20.0, "render_size_px": 512})["db"]
+
+
+@pytest.fixture(scope="session")
+def two_lamp_frame(catalogue):
+    cam_W, look = [-2.5, -1.5, 1.0], [0.6, 0.6, 2.8]
+    poses = {"model_1": lamp_pose(cam_W, lamp_W=[0.0, 0.0, 2.8], look_at=look),
+             "model_3": lamp_pose(cam_W, lamp_W=[1.2, 1.2, 2.8], look_at=look)}
+    img = render_lamps([(catalogue.models[m], T) for m, T in poses.items()])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    return img, cand, poses
+
+
+def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame):
+    img, cand, poses = two_lamp_frame
+    assert cand["kept"].any()
+    out = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
+    rois, tree = out["rois"], out["tensors"]
+    assert list(rois.columns) == tstage.ROI_COLUMNS
+    assert len(rois) == 2
+    for mid, T in poses.items():  # each lamp's true emitter lies inside one ROI
+        uv = CAMERA.project(T, catalogue.models[mid].emitter_corners)
+        inside = [(r.x0 <= uv[:, 0]).all() and (uv[:, 0] < r.x1).all() and (r.y0 <= uv[:, 1]).all()
+                  and (uv[:, 1] < r.y1).all() for r in rois.itertuples()]
+        assert sum(inside) == 1, mid
+    area = ((rois.x1 - rois.x0) * (rois.y1 - rois.y0)).sum()
+    assert area < 0.3 * CAMERA.width * CAMERA.height
+    kept = set(cand.loc[cand.kept, "hyp_id"])
+    served = {h for r in rois.itertuples() for h in json.loads(r.hyp_ids)}
+    assert served == kept - {int(k) for k in tree.attrs[""]["dropped"]}
+    for r in rois.itertuples():
+        g = f"roi_{r.roi_id}"
+        shape = (60, r.y1 - r.y0, r.x1 - r.x0)
+        assert tree[f"{g}/dt3"].shape == shape and tree[f"{g}/idt3"].shape == shape
+        assert tree[f"{g}/dt3_smooth"].shape == shape and tree[f"{g}/dt3"].dtype == np.float32
+        assert tree.attrs[g]["box"] == [r.x0, r.y0, r.x1, r.y1]
+        assert r.bytes_dt3 == tree[f"{g}/dt3"].nbytes and r.n_segments > 4
+        assert r.total_ms >= r.edge_ms + r.dist_ms + r.rec_ms + r.integ_ms + r.smth_ms - 1e-6
+        assert 0 <= tree[f"{g}/dt3"].min() and tree[f"{g}/dt3"].max() <= 30.0
+
+
+def test_parallel_rois_give_identical_tensors(catalogue, templates, two_lamp_frame):
+    img, cand, _ = two_lamp_frame
+    a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
+    b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 2})
+    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6
+    for k in a["tensors"]:
+        np.testing.assert_array_equal(a["tensors"][k], b["tensors"][k])
+    cols = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments"]
+    pd.testing.assert_frame_equal(a["rois"][cols], b["rois"][cols])
+
+
+def test_hypotheses_off_image_or_behind_are_dropped_with_reason(catalogue, templates, two_lamp_frame):
+    img, cand, poses = two_lamp_frame
+    base = cand[cand.kept].iloc[0].to_dict()
+    off = poses["model_1"].copy()
+    off[0, 3] += 20.0       # far to the right: projects off the image
+    behind = poses["model_1"].copy()
+    behind[2, 3] = -3.0     # behind the camera: nothing to project
+    rows = [{**base, "hyp_id": 100, "blob_id": 50, **pose_to_row(off)},
+            {**base, "hyp_id": 101, "blob_id": 51, **pose_to_row(behind)}]
+    out = tstage.compute_tensors(img, CAMERA, pd.concat([cand, pd.DataFrame(rows)], ignore_index=True),
+                                 templates, {})
+    dropped = out["tensors"].attrs[""]["dropped"]
+    assert dropped == {"100": "off_image", "101": "empty_template"}
+    assert not any(50 in json.loads(b) or 51 in json.loads(b) for b in out["rois"].blob_ids)
+
+
+def test_no_kept_candidate_gives_no_roi(templates, two_lamp_frame):
+    img, cand, _ = two_lamp_frame
+    out = tstage.compute_tensors(img, CAMERA, cand.assign(kept=False), templates, {})
+    assert len(out["rois"]) == 0 and len(out["tensors"]) == 0
+    assert list(out["rois"].columns) == tstage.ROI_COLUMNS
+
+
+def test_merge_rule_never_costs_more_pixels():
+    a = {"box": (0, 0, 100, 100), "blob_ids": [0], "hyp_ids": [0]}
+    b = {"box": (10, 5, 105, 98), "blob_ids": [1], "hyp_ids": [1]}     # mostly the same area
+    c = {"box": (90, 90, 300, 300), "blob_ids": [2], "hyp_ids": [2]}   # corner overlap only
+    merged = tstage.merge_boxes([a, b, c], "auto")
+    assert [m["box"] for m in merged] == [(0, 0, 105, 100), (90, 90, 300, 300)]
+    assert merged[0]["blob_ids"] == [0, 1]
+    assert len(tstage.merge_boxes([a, b, c], "never")) == 3
+    assert [m["box"] for m in tstage.merge_boxes([a, b, c], "always")] == [(0, 0, 300, 300)]
