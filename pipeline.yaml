@@ -31,5 +31,201 @@ stages:
     outputs:
       db: zarr
     params:
-      min_elevation_deg: 10.0
-    code: [stages/templates.py, lampflow/catalogue.py]
+      min_elevation_deg: 10.0     # views from >= this elevation above the ceiling plane (paper: tilt [10, 90] deg)
+      view_step_deg: 15.0         # mean angular spacing of viewpoints: 105 views; 10 deg doubles size+time for ~1 pp visibility (benchmarks/templates.py)
+      sharp_threshold: 0.92       # paper's V: edge sharp when <na, nb> < V
+      edge_step_m: 0.0015         # edge sampling step (paper: 1-2 mm)
+      render_size_px: 1024        # square occlusion render; focal fits the largest model at nominal distance
+      nominal_distance_m: 3.0     # camera distance of the occlusion render
+      depth_tolerance_m: 0.003    # a sample is hidden when a surface is > this in front of it
+      occlusion_window_px: 1      # half window of the depth test (3x3)
+    code: [stages/templates.py, lampflow/catalogue.py, lampflow/meshedges.py, lampflow/templatedb.py, lampflow/render.py]
+
+  candidates:
+    function: lampflow.stages.candidates:detect_candidates
+    granularity: per_frame
+    inputs:
+      frame: source.frame
+      camera: source.camera
+      catalogue: source.catalogue
+    outputs:
+      candidates: parquet
+    params:
+      box_kernel: 3             # paper: 3x3 normalized box filter
+      hist_smooth: 11           # paper: 11-sample moving average of the normalized histogram
+      b_upper: 1.0              # paper B_u (T_L: end of the dense background, see stages/candidates.py)
+      b_lower: 0.015            # paper B_l (T_U: first rise of the histogram after T_L)
+      opening_kernel: 3         # px, elliptic structuring element of the opening
+      merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
+      min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
+      border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis; -1: off
+      roll_max_deg: 20.0        # paper: roll within +-20 deg (camera held upright)
+      roll_free_cone_deg: 15.0  # no roll test when the emitter normal is this close to the optical axis
+      tilt_min_deg: 10.0        # paper: tilt [10, 90] deg from the ceiling plane
+      tilt_max_deg: 90.0
+      distance_min_m: 0.3
+      distance_max_m: 15.0
+      max_reproj_px: 3.0        # RMS corner reprojection error of the PnP pose
+      pnp_method: planar_lm     # both planar-ambiguity poses, LM-refined (paper: iterative; see stages/candidates.py)
+    code: [stages/candidates.py, lampflow/polyfit.py, lampflow/catalogue.py, lampflow/transforms.py]
+
+  tensors:
+    function: lampflow.stages.tensors:compute_tensors
+    granularity: per_frame
+    inputs:
+      frame: source.frame
+      camera: source.camera
+      candidates: candidates.candidates
+      templates: templates.db
+    outputs:
+      rois: parquet
+      tensors: zarr
+    params:
+      n_bins: 60                # paper: 60 orientation bins over [0, pi) of the edge DIRECTION (lampflow/chamfer.py)
+      truncate_px: 30.0         # px, per-bin DT truncation before the orientation recursion (FDCM, D2CO)
+      penalty_px_per_bin: 0.5   # px per bin (FDCM d; D2CO lambda=6/rad = 0.314 px/bin at N=60); benchmarks/tensors.py --penalty
+      dt_mask: precise          # exact Euclidean DT (FDCM); 5 = OpenCV 5x5 mask (D2CO)
+      min_segment_px: 0.0       # px, LSD segments shorter than this are ignored
+      roi_margin_px: 16         # px around the projected templates (>= selection.search_radius_px + DT reach)
+      view_neighbours: 4        # template views nearest the PnP line of sight that bound the ROI
+      merge_rois: auto          # auto: merge overlapping ROIs when the union has no more pixels | never | always
+      parallel_rois: 2          # threads over the ROIs of a frame (paper's PAR); results identical
+    code: [stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
+
+  selection:
+    function: lampflow.stages.selection:select_models
+    granularity: per_frame
+    inputs:
+      camera: source.camera
+      candidates: candidates.candidates
+      templates: templates.db
+      rois: tensors.rois
+      tensors: tensors.tensors
+    outputs:
+      selection: parquet
+    params:
+      view_neighbours: 4        # template views nearest the PnP line of sight evaluated per hypothesis
+      search_radius_px: 6       # px, image translations searched around each template pose
+      search_step_px: 2         # px, translation grid step (FDCM: 2)
+      depth_search_frac: 0.1    # PnP distance searched within +-this fraction ...
+      depth_search_steps: 2     # ... in this many steps each way (0: PnP distance only)
+    code: [stages/selection.py, stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
+
+  refinement:
+    function: lampflow.stages.refinement:refine_detections
+    granularity: per_frame
+    inputs:
+      frame: source.frame
+      camera: source.camera
+      selection: selection.selection
+      tensors: tensors.tensors
+      rois: tensors.rois
+      templates: templates.db
+      catalogue: source.catalogue
+    outputs:
+      detections: parquet
+    params:
+      max_iterations: 50        # D2CO: 50-100 LM iterations
+      huber_delta: 1.0          # px (D2CO)
+      loss: huber               # robust loss of least_squares (D2CO: huber; cauchy measured as an alternative)
+      score_threshold: 0.6      # accept a detection at score >= this (D2CO ~0.6; see benchmarks/refinement.py)
+      grad_threshold: 0.02      # normalised gradient magnitude (intensity in [0,1] per px) a scored point needs
+      offimage_score: 0.6       # score of a point projected outside the image (D2CO)
+      runner_up_margin: 0.05    # also refine models whose FDCM cost is within this of the chosen one ([0,1] units)
+      reselect_every: 10        # iterations between template-view re-selections
+      max_points: 300           # template points per optimisation round (evenly strided)
+      min_depth_m: 0.1          # cheirality bound on t_z
+      tensor: dt3_smooth        # ROI array the residual reads (dt3_smooth | dt3)
+    code: [stages/refinement.py, lampflow/d2co.py, lampflow/templatedb.py, lampflow/transforms.py]
+
+  fusion:
+    function: lampflow.stages.fusion:fuse_detections
+    granularity: global
+    inputs:
+      detections: refinement.detections
+      frame_poses: source.frame_poses
+      extrinsic: source.extrinsic
+      catalogue: source.catalogue
+      camera: source.camera
+    outputs:
+      lamps: parquet
+      associations: parquet
+    params:
+      association_distance_m: 0.4   # paper §3.5 threshold: join the nearest lamp closer than this
+      ray_weight: 0.5               # along-viewing-ray share of that distance (PnP errs in depth)
+      min_score: 0.0                # on top of refinement's `accepted`
+      min_detections: 2             # lamps seen fewer times are dropped (lamp_id -1 in associations)
+      merge_reprojection_px: 20.0   # merge pass: median reprojection gap between two tracks
+    code: [stages/fusion.py, lampflow/transforms.py]
+
+  bim:
+    function: lampflow.stages.bim:write_bim
+    granularity: global
+    inputs:
+      lamps: fusion.lamps
+      building: source.building
+      catalogue: source.catalogue
+    outputs:
+      gbxml: xml
+      assignments: parquet
+    params:
+      space_tolerance_m: 0.3        # lamps this far outside every Space boundary go to the nearest (shell-to-wall gap)
+      geometry: shell               # Space boundary: shell (ShellGeometry, else Surfaces) | surfaces
+    code: [stages/bim.py, lampflow/gbxml.py, lampflow/transforms.py]
+
+  reports:
+    function: lampflow.stages.reports:build_reports
+    granularity: global
+    inputs:
+      detections: refinement.detections
+      candidates: candidates.candidates
+      rois: tensors.rois
+      lamps: fusion.lamps
+      associations: fusion.associations
+      assignments: bim.assignments
+      gbxml: bim.gbxml
+      catalogue: source.catalogue
+      ground_truth: source.ground_truth
+      frame_index: source.frame_index
+      frame_samples: source.frame_samples
+      camera: source.camera
+      frame_poses: source.frame_poses
+      extrinsic: source.extrinsic
+      building: source.building
+      templates: templates.db
+    outputs:
+      report: files
+    publish: [report]
+    params:
+      match_iou: 0.5                # a detection is on a true lamp when their image emitters overlap by this IoU
+      min_visible_fraction: 0.9     # a lamp sighting must be found (else "missed") when this visible ...
+      max_distance_m: 10.0          # ... at most this far (paper: ~10 m) ...
+      min_elevation_deg: 10.0       # ... and this high above the ceiling plane (paper tilt filter)
+      lamp_match_distance_m: 0.5    # a fused lamp matches a true lamp within this distance (paper 0.4 m association)
+      distance_bins_m: [0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 15.0]
+      angle_bins_deg: [0.0, 10.0, 20.0, 30.0, 45.0, 60.0, 90.0]
+      confidence_score: 0.85        # paper: every misclassification scored below 0.85
+      dpi: 100
+    code: [stages/reports.py, lampflow/evaluation.py, lampflow/gbxml.py, stages/tensors.py, lampflow/templatedb.py]
+
+  timing:
+    function: lampflow.stages.reports:timing
+    granularity: global
+    volatile: true                  # never cached: rendered from the cache's records at every publish
+    inputs:
+      records: source.run_records
+      rois: tensors.rois
+      frame_samples: source.frame_samples
+      camera: source.camera
+    outputs:
+      timing: files
+    publish: [timing]
+    params:
+      n_bins: 60                    # keep equal to tensors' params: the whole-image tensors timed here
+      truncate_px: 30.0
+      penalty_px_per_bin: 0.5
+      dt_mask: precise
+      min_segment_px: 0.0
+      whole_image_frames: 6         # sample frames on which the whole-image tensors are timed
+      dpi: 100
+    code: [stages/reports.py, lampflow/chamfer.py]
