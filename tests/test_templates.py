@@ -1,6 +1,7 @@
 """Visible-edge extraction and the template DB (paper §3.1 "Model registration")."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -267,3 +268,44 @@ def test_build_is_deterministic(db):
     for k, arr in again.items():
         assert np.array_equal(arr, tree[f"models/model_3/{k}"]), k
     assert build_templates(one, params)["db"].attrs["models/model_3"]["n_views"] > 0
+
+
+# ------------------------------------------------------------------ cache invalidation
+def _templates_key(tmp_path, name):
+    """The templates entry key the engine plans for the demo survey on a copy of the catalogue."""
+    from lampflow.engine import build_plan
+    from lampflow.pipeline import load_pipeline
+    from lampflow.survey import load_survey
+    pipeline = ROOT / "pipeline.yaml"
+    survey_dir = tmp_path / "survey"
+    if not survey_dir.exists():
+        shutil.copytree(ROOT / "examples" / "demo", survey_dir)
+        text = (survey_dir / "survey.yaml").read_text().replace("../../catalogue/lamps.yaml",
+                                                                 "../catalogue/lamps.yaml")
+        (survey_dir / "survey.yaml").write_text(text)
+    survey = load_survey(survey_dir / "survey.yaml", load_pipeline(pipeline))
+    plan = build_plan(pipeline, survey, tmp_path / f"cache_{name}")
+    (task,) = plan.stage_tasks("templates")
+    return task.key
+
+
+def test_db_is_rebuilt_only_when_catalogue_mesh_or_parameter_changes(tmp_path):
+    shutil.copytree(ROOT / "catalogue", tmp_path / "catalogue")
+    base = _templates_key(tmp_path, "a")
+    assert _templates_key(tmp_path, "b") == base                       # nothing changed
+    mesh = tmp_path / "catalogue" / "meshes" / "model_3.obj"
+    original = mesh.read_bytes()
+    mesh.write_bytes(original + b"\n# touched\n")
+    assert _templates_key(tmp_path, "c") != base                       # a mesh file
+    mesh.write_bytes(original)
+    assert _templates_key(tmp_path, "d") == base
+    yml = tmp_path / "catalogue" / "lamps.yaml"
+    yml.write_text(yml.read_text().replace("cost_eur: 95.0", "cost_eur: 96.0", 1))
+    assert _templates_key(tmp_path, "e") != base                       # the catalogue file
+    yml.write_text(yml.read_text().replace("cost_eur: 96.0", "cost_eur: 95.0", 1))
+    assert _templates_key(tmp_path, "f") == base
+    survey = tmp_path / "survey" / "survey.yaml"
+    survey.write_text(survey.read_text() + "params:\n  templates:\n    view_step_deg: 20.0\n")
+    assert _templates_key(tmp_path, "g") != base                       # a parameter
+    survey.write_text(survey.read_text().replace("view_step_deg: 20.0", "view_step_deg: 15.0"))
+    assert _templates_key(tmp_path, "h") == base                       # the default, spelled out

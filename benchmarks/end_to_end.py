@@ -1,0 +1,121 @@
+"""End-to-end throughput of the shipped pipeline on a synthetic lab survey.
+
+    PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/end_to_end.py \
+        [--frames 600] [--seed 303] [--size 640x480] [--scheduler processes] [--work DIR] [--json]
+
+Renders (or reuses, when present in ``--work``) a ``lab`` survey, then, in one
+process and one after the other on the same frames:
+
+1. a cold run with 1 worker (fresh cache),
+2. a cold run with 2 workers (fresh cache),
+3. a warm rerun of (2) (every entry cached: only planning and the hash checks).
+
+Printed: frames per second end to end (cold, 2 workers; the ``templates`` stage,
+global and computed once per catalogue, is inside that time), the share of the
+summed stage time per stage (from the cache's metadata records), the speed-up of 2
+workers over 1, and warm/cold. ``--json`` prints the same as one JSON object with
+keys ``fps``, ``fps_1_worker``, ``speedup_2_over_1``, ``warm_over_cold``,
+``stage_share``, ``stage_ms_per_frame``, ``peak_rss_mb`` and the raw seconds.
+The reports stage is part of the DAG and so of the time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from lampflow.engine import build_plan, execute  # noqa: E402
+from lampflow.cache import Cache  # noqa: E402
+from lampflow.pipeline import load_pipeline  # noqa: E402
+from lampflow.survey import load_survey  # noqa: E402
+
+PIPELINE = ROOT / "pipeline.yaml"
+
+
+def ensure_survey(work: Path, frames: int, seed: int, size: tuple[int, int]) -> Path:
+    d = work / f"lab_s{seed}_f{frames}_{size[0]}x{size[1]}"
+    path = d / "survey.yaml"
+    if not (d / "ground_truth" / "visibility.csv").is_file():
+        from lampflow.synth.survey import write_survey
+        t0 = time.perf_counter()
+        path = write_survey("lab", d, seed=seed, frames=frames, width=size[0], height=size[1])
+        print(f"rendered {frames} lab frames in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return path
+
+
+def cold_run(survey_path: Path, cache_dir: Path, scheduler: str, workers: int) -> tuple[float, dict]:
+    shutil.rmtree(cache_dir, ignore_errors=True)
+    return timed_run(survey_path, cache_dir, scheduler, workers)
+
+
+def timed_run(survey_path: Path, cache_dir: Path, scheduler: str, workers: int) -> tuple[float, dict]:
+    survey = load_survey(survey_path, load_pipeline(PIPELINE))
+    t0 = time.perf_counter()
+    plan = build_plan(PIPELINE, survey, cache_dir)
+    summary = execute(plan, scheduler=scheduler, workers=workers, progress=False)
+    return time.perf_counter() - t0, summary
+
+
+def stage_records(cache_dir: Path) -> dict[str, dict]:
+    """Per stage: summed entry seconds and the largest peak RSS, from the metadata records."""
+    out: dict[str, dict] = {}
+    for stage, _, d in Cache(cache_dir).entries():
+        meta = json.loads((d / "meta.json").read_text())
+        s = out.setdefault(stage, {"seconds": 0.0, "peak_rss_mb": 0.0})
+        s["seconds"] += meta["seconds"]
+        s["peak_rss_mb"] = max(s["peak_rss_mb"], meta["peak_rss_bytes"] / 2**20)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--seed", type=int, default=303)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--scheduler", default="processes")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lampflow_bench_end_to_end"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    size = tuple(int(v) for v in args.size.split("x"))
+    survey = ensure_survey(args.work, args.frames, args.seed, size)
+
+    t1, s1 = cold_run(survey, args.work / "cache_1", args.scheduler, 1)
+    t2, s2 = cold_run(survey, args.work / "cache_2", args.scheduler, 2)
+    tw, sw = timed_run(survey, args.work / "cache_2", args.scheduler, 2)
+    rec = stage_records(args.work / "cache_2")
+    total = sum(r["seconds"] for r in rec.values())
+    n = args.frames
+    result = {
+        "frames": n, "size": list(size), "scheduler": args.scheduler, "load_avg_1min": os.getloadavg()[0],
+        "fps": round(n / t2, 3), "fps_1_worker": round(n / t1, 3),
+        "speedup_2_over_1": round(t1 / t2, 3), "warm_over_cold": round(tw / t2, 5),
+        "cold_1_worker_s": round(t1, 2), "cold_2_workers_s": round(t2, 2), "warm_s": round(tw, 3),
+        "entries": s2["computed"], "warm_computed": sw["computed"],
+        "stage_share": {k: round(r["seconds"] / total, 4) for k, r in rec.items()},
+        "stage_ms_per_frame": {k: round(r["seconds"] / n * 1e3, 2) for k, r in rec.items()},
+        "peak_rss_mb": {k: round(r["peak_rss_mb"], 1) for k, r in rec.items()},
+    }
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"end to end: lab scene, {n} frames {size[0]}×{size[1]}, scheduler {args.scheduler} "
+          f"(1-min load average at the end {result['load_avg_1min']:.2f})")
+    print(f"  cold, 1 worker     {t1:9.1f} s   {n / t1:6.2f} frames/s")
+    print(f"  cold, 2 workers    {t2:9.1f} s   {n / t2:6.2f} frames/s   speed-up {t1 / t2:.2f}×")
+    print(f"  warm rerun         {tw:9.3f} s   warm/cold {tw / t2:.4f}  ({sw['computed']} entries computed)")
+    print("  stage           share   ms/frame   peak RSS")
+    for k, r in sorted(rec.items(), key=lambda kv: -kv[1]["seconds"]):
+        print(f"    {k:12s} {r['seconds'] / total:7.1%} {r['seconds'] / n * 1e3:9.1f} {r['peak_rss_mb']:8.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
