@@ -273,7 +273,7 @@ class _PeakRSS:
     def __init__(self):
         import psutil
         self._proc = psutil.Process()
-        self.peak = self._proc.memory_info().rss
+        self.start = self.peak = self._proc.memory_info().rss   # start: what the process held before
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -427,7 +427,7 @@ def run_task(ctx: Context, task: Task) -> str:
                 "frames": [task.frame_ids[0], task.frame_ids[-1], len(task.frame_ids)] if task.frame_ids else None,
                 "inputs": task.inputs, "params": stage_params(_pipeline(ctx.pipeline_path), ctx.params, task.stage)
                 if task.stage != FRAMES else {},
-                "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak,
+                "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak, "rss_start_bytes": rss.start,
                 "host": socket.gethostname(), "pid": os.getpid(), "versions": _versions(), **extra}
         with cache.writer(task.stage, task.key) as d:
             for name, value in outputs.items():
@@ -796,7 +796,7 @@ def status(plan: Plan) -> dict:
 def run_records(ctx: Context) -> dict[str, Any]:
     """The cache's metadata records of this plan's entries, for timing and memory reports.
 
-    ``entries``: one row per committed entry (stage, batch, seconds, peak_rss_bytes,
+    ``entries``: one row per committed entry (stage, batch, seconds, peak_rss_bytes, rss_growth_bytes,
     n_frames, bytes, run_id, host); ``frames``: per-frame stage time (stage, frame_id,
     seconds); ``cache_bytes``: size of the whole cache directory.
     """
@@ -811,12 +811,14 @@ def run_records(ctx: Context) -> dict[str, Any]:
         size = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
         rows.append({"stage": t.stage, "batch": -1 if t.batch is None else t.batch, "key": t.key,
                      "seconds": m["seconds"], "peak_rss_bytes": m["peak_rss_bytes"],
+                     # the entry's own growth: peak minus the RSS its process held at its start
+                     "rss_growth_bytes": m["peak_rss_bytes"] - m.get("rss_start_bytes", m["peak_rss_bytes"]),
                      "n_frames": int(m.get("n_frames") or 0), "bytes": size, "run_id": m["run_id"],
                      "host": m["host"], "started": m["started"]})
         for fid, sec in (m.get("frame_seconds") or {}).items():
             frames.append({"stage": t.stage, "frame_id": int(fid), "seconds": float(sec)})
     total = sum(p.stat().st_size for p in cache.root.rglob("*") if p.is_file()) if cache.root.exists() else 0
-    return {"entries": pd.DataFrame(rows, columns=["stage", "batch", "key", "seconds", "peak_rss_bytes", "n_frames",
+    return {"entries": pd.DataFrame(rows, columns=["stage", "batch", "key", "seconds", "peak_rss_bytes", "rss_growth_bytes", "n_frames",
                                                    "bytes", "run_id", "host", "started"]),
             "frames": pd.DataFrame(frames, columns=["stage", "frame_id", "seconds"]), "cache_bytes": total}
 

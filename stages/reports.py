@@ -29,8 +29,11 @@ Files of ``reports`` (output ``report``, format ``files``)
                          truth coloured by model)
 ``recall_bins.png``      per-frame detection recall / precision by distance and angle bins
 ``map.png``              top-down map: Spaces of the building, fused lamps (emitter outline,
-                         coloured by model), ground-truth lamps (×)
-``gallery_{frame}.png``  sample frames with blobs, ROIs and refined model edges drawn
+                         coloured by model; lamps outside every Space ringed in red with their
+                         distance to the nearest Space), ground-truth lamps (×), camera path
+``gallery_{frame}.png``  sample frames with blobs, ROIs and refined model edges drawn (accepted
+                         detections labelled with model and score, the label green / red / grey
+                         for correct model / wrong model / on no lamp with ground truth)
 ``index.html``           the page (PNG inlined as base64 data URIs, inline CSS, no script)
 
 metrics.json keys
@@ -44,6 +47,13 @@ name, lamps, by_model`` {model: count}, ``power_w, lumens`` (totals from catalog
 luminaire power; lumens × lamps per luminaire), ``truth`` (ground-truth lamp count or null)
 and ``truth_by_model``.
 ``totals``: ``lamps, power_w, lumens``.
+``lamps``: list per fused lamp (by ``lamp_id``) of ``lamp_id, model_id, x, y, z, score,
+n_detections, space_id`` (as ``lamps.csv``), ``outside_m`` (distance to the nearest Space when
+outside every Space, from ``bim.assignments``, else null) and, with ground truth (else null):
+``truth`` (``matched`` | ``duplicate`` | ``false``, as in ``ground_truth.lamps``),
+``truth_lamp_id, truth_model_id`` (the matched true lamp; for a duplicate the nearest one),
+``position_error_m`` (distance to that true lamp), ``orientation_error_deg`` (matched lamps
+only; up to the emitter's symmetry).
 ``ground_truth``: null without ground truth, else
 
 * ``detection``: per-frame detection of lamps (a ground-truth lamp of a frame is detected
@@ -57,8 +67,9 @@ and ``truth_by_model``.
   fraction ≥ ``min_visible_fraction`` binned by their true distance / elevation; detections
   binned by their own).
 * ``identification``: ``n_matched`` (accepted detections on a lamp), ``n_correct`` (same
-  model as the lamp), ``accuracy`` (ratio, the paper's 96.9 %), ``below_score`` (wrong ones
-  with score < 0.85, the paper's observation), ``confusion``: ``{rows, columns, counts}``
+  model as the lamp), ``accuracy`` (ratio, the paper's 96.9 %), ``n_wrong`` (= n_matched −
+  n_correct), ``below_score`` (wrong ones with score < ``confidence_score``, the paper's
+  observation), ``confusion``: ``{rows, columns, counts}``
   (rows = true model + "false", columns = identified model + "missed").
 * ``lamps``: fused lamps against the ground-truth lamps (one-to-one within
   ``lamp_match_distance_m``): ``n_truth, n_observable`` (lamps eligible in at least one
@@ -67,19 +78,31 @@ and ``truth_by_model``.
   distance of an already matched truth lamp), ``model_accuracy`` (matched with the right
   model), ``position_error_m`` and ``orientation_error_deg`` (``{mean, median, p95, max}``
   over matched lamps; orientation up to the emitter's symmetry), ``spaces_correct``
-  (Spaces whose lamp count equals the truth) and ``spaces_total``.
+  (Spaces whose lamp count equals the truth), ``spaces_correct_by_model`` (Spaces whose count
+  of every model equals the truth) and ``spaces_total``.
+
+``params``: the stage's parameters used.
 
 NaN (e.g. a recall without lamps) is written as null.
 
 Files of ``timing`` (output ``timing``, format ``files``)
 ---------------------------------------------------------
-``timing.json``: ``cache_bytes``; ``stages`` {stage: ``entries, frames, total_s,
-frame_median_ms, frame_p95_ms, frame_mean_ms, peak_rss_mb, bytes, runs``}; ``tensors``:
-``samples`` (list per sample frame of ``frame_id, whole`` {edge_ms … total_ms, mb, pixels},
-``rois`` {n, edge_ms … total_ms, mb, pixels} or null without ROIs, ``stage_ms`` (the tensors
-stage function's wall time on that frame: ROIs in ``parallel_rois`` threads — the paper's
-PAR column)), ``mean_whole_ms, mean_rois_ms, ratio`` (mean ROI / mean whole over the
-samples with ROIs), ``per_frame`` {frame_id: summed ROI total_ms}.
+``timing.json``: ``load_average`` (1, 5, 15 min, when timed) and ``cpu_count``;
+``cache_bytes`` (the whole cache directory, entries of earlier code and
+params included); ``stages`` {stage: ``entries, frames, total_s, frame_median_ms,
+frame_p95_ms, frame_mean_ms, peak_rss_mb`` (largest sampled RSS of the process computing an
+entry: the whole process, so an upper bound when stages share a process), ``rss_growth_mb``
+(largest growth of that RSS during one entry of the stage, above what the process held when
+the entry started: the stage's own memory, a lower bound since freed memory is reused), ``bytes`` (this
+plan's entries on disk), ``runs``}; ``parallel_rois``; ``tensors``: ``samples`` (list per
+sample frame of ``frame_id``, ``whole`` {edge_ms … total_ms, mb, pixels} and ``rois`` {n,
+edge_ms … total_ms (summed over the ROIs), par_ms (wall time with the ROIs in
+``parallel_rois`` threads: the paper's PAR column), mb, pixels} both timed by this stage one
+after the other, ``rois_recorded`` {n, edge_ms … total_ms, mb, pixels, stage_ms} as the
+tensors stage recorded them in its run; ``rois``/``rois_recorded`` null without ROIs),
+``mean_whole_ms, mean_rois_ms, mean_rois_par_ms, mean_rois_recorded_ms``, ``ratio`` /
+``ratio_par`` (mean ROI / mean whole over the samples with ROIs),
+``mean_whole_all_samples_ms``, ``per_frame`` {frame_id: recorded summed ROI total_ms}.
 ``timing.html`` and ``tensor_times.png`` (per-frame tensor time plot).
 """
 from __future__ import annotations
@@ -89,6 +112,7 @@ import html
 import io
 import json
 import math
+import time
 from typing import Any
 
 import cv2
@@ -157,11 +181,15 @@ def _model_colours(models: list[str]) -> dict[str, str]:
     return {m: PALETTE[i % len(PALETTE)] for i, m in enumerate(models)}
 
 
-def _png(fig: Figure, dpi: int) -> bytes:
-    """PNG bytes of a figure, without the Software stamp (byte-identical reruns)."""
+def _png(fig: Figure, dpi: int, tight: bool = False) -> bytes:
+    """PNG bytes of a figure, without the Software stamp (byte-identical reruns).
+
+    ``tight``: crop to the drawn content (the map: an equal-aspect axes plus a legend beside it,
+    which the constrained layout clipped)."""
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None})
+    extra = {"bbox_inches": "tight", "pad_inches": 0.12} if tight else {}
+    fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None}, **extra)
     return buf.getvalue()
 
 
@@ -316,8 +344,61 @@ def accuracy(dets: pd.DataFrame, sightings: pd.DataFrame, lamps: pd.DataFrame, l
         "model_accuracy": _ratio(model_ok, len(matches)),
         "position_error_m": _stats(pos_err), "orientation_error_deg": _stats(rot_err),
         "spaces_correct": int(sum(r["lamps"] == r["truth"] for r in spaces_cmp)),
+        "spaces_correct_by_model": int(sum(r["by_model"] == r["truth_by_model"] for r in spaces_cmp)),
         "spaces_total": int(len(spaces_cmp))}
     return {"detection": detection, "identification": identification, "lamps": lamp_metrics}, cm, matches
+
+
+def lamp_list(lamps: pd.DataFrame, assignments: pd.DataFrame | None, truth: pd.DataFrame | None, matches: list,
+              catalogue, match_distance_m: float) -> list[dict]:
+    """``metrics.json``'s ``lamps``: one record per fused lamp (by lamp_id) with its Space and, with
+    ground truth, the true lamp it matches.
+
+    ``outside_m``: distance to the nearest Space when the lamp is outside every Space (the ``bim``
+    assignment's distance), else null. ``truth``: ``matched`` (paired one-to-one with a true lamp),
+    ``duplicate`` (unpaired, within ``match_distance_m`` of an already paired true lamp) or ``false``
+    (no true lamp that near); null without ground truth.
+    """
+    if lamps is None or not len(lamps):
+        return []
+    lamps = lamps.reset_index(drop=True)
+    asg = {}
+    if assignments is not None and len(assignments):
+        asg = {int(r.lamp_id): (str(r.space_id), float(getattr(r, "distance_m", np.nan)))
+               for r in assignments.itertuples(index=False)}
+    cat_models = getattr(catalogue, "models", {}) or {}
+    pair = {i: (j, d) for i, j, d in matches}
+    paired_truth = {j for _, j, _ in matches}
+    if truth is not None:
+        truth = truth.reset_index(drop=True)
+        gt_xyz = truth[["x", "y", "z"]].to_numpy(float)
+        Tg = poses_from_table(truth.rename(columns={"x": "tx", "y": "ty", "z": "tz"})) if len(truth) else []
+    Tp = poses_from_table(lamps)
+    out = []
+    for i, r in enumerate(lamps.itertuples(index=False)):
+        sid, dist = asg.get(int(r.lamp_id), ("", float("nan")))
+        rec = {"lamp_id": int(r.lamp_id), "model_id": str(r.model_id), "x": float(r.tx), "y": float(r.ty),
+               "z": float(r.tz), "score": float(r.score), "n_detections": int(r.n_detections), "space_id": sid,
+               "outside_m": dist if sid == "" else None, "truth": None, "truth_lamp_id": None,
+               "truth_model_id": None, "position_error_m": None, "orientation_error_deg": None}
+        if truth is not None:
+            if i in pair:
+                j, d = pair[i]
+                gm = str(truth["model_id"].iloc[j])
+                rec.update(truth="matched", truth_lamp_id=str(truth["lamp_id"].iloc[j]), truth_model_id=gm,
+                           position_error_m=float(d),
+                           orientation_error_deg=ev.orientation_error_deg(Tp[i][:3, :3], Tg[j][:3, :3],
+                                                                          cat_models.get(gm)))
+            else:
+                d = np.linalg.norm(gt_xyz - Tp[i][:3, 3], axis=1) if len(gt_xyz) else np.zeros(0)
+                j = int(np.argmin(d)) if d.size else -1
+                near = j >= 0 and d[j] <= match_distance_m
+                rec["truth"] = "duplicate" if near and j in paired_truth else "false"
+                if near:
+                    rec.update(truth_lamp_id=str(truth["lamp_id"].iloc[j]), truth_model_id=str(truth["model_id"].iloc[j]),
+                               position_error_m=float(d[j]))
+        out.append(rec)
+    return sorted(out, key=lambda x: x["lamp_id"])
 
 
 # ------------------------------------------------------------------------------ figures
@@ -345,34 +426,58 @@ def confusion_figure(cm: pd.DataFrame, dpi: int) -> bytes:
 
 def scatter_figure(dets: pd.DataFrame, x: str, y: str, xlabel: str, ylabel: str, models: list[str],
                    with_truth: bool, dpi: int, score_line: float | None = None) -> bytes:
-    """Accepted detections, ``x`` vs ``y``: marker per identified model; colour correct / wrong / on no lamp."""
-    fig = _figure(5.2, 3.6)
+    """Accepted detections, ``x`` vs ``y``: marker per identified model; colour correct / wrong / on no lamp
+    (with ground truth; else colour per model). One legend above the axes: colours, then markers."""
+    from matplotlib.lines import Line2D
+
+    fig = _figure(5.2, 4.0)
     ax = fig.add_subplot()
     _style(ax)
     markers = ["o", "s", "^", "D", "v", "P", "X", "*"]
     colours = _model_colours(models)
     acc = dets[dets["accepted"]] if len(dets) else dets
+    handles = []
+    groups_seen = set()
     for k, m in enumerate(models + sorted(set(acc["model_id"]) - set(models)) if len(acc) else models):
         d = acc[acc["model_id"] == m] if len(acc) else acc
         if not len(d):
             continue
         mk = markers[k % len(markers)]
         if with_truth:
-            groups = [(d[d["correct"]], C_OK, "correct"), (d[(d["gt_lamp_id"] != "") & ~d["correct"]], C_WRONG, "wrong model"),
+            groups = [(d[d["correct"]], C_OK, "correct model"),
+                      (d[(d["gt_lamp_id"] != "") & ~d["correct"]], C_WRONG, "wrong model"),
                       (d[d["gt_lamp_id"] == ""], C_FALSE, "on no lamp")]
             for g, col, lab in groups:
                 if len(g):
-                    ax.scatter(g[x], g[y], s=26, marker=mk, c=col, alpha=0.75, edgecolors="white", linewidths=0.4,
-                               label=f"{m} {lab}")
+                    groups_seen.add(lab)
+                    ax.scatter(g[x], g[y], s=26, marker=mk, c=col, alpha=0.75, edgecolors="white", linewidths=0.4)
+            handles.append(Line2D([], [], ls="none", marker=mk, ms=6, mfc="#666", mec="white", label=f"as {m}"))
         else:
             ax.scatter(d[x], d[y], s=26, marker=mk, c=colours.get(m, "#555"), alpha=0.8, edgecolors="white",
-                       linewidths=0.4, label=m)
+                       linewidths=0.4)
+            handles.append(Line2D([], [], ls="none", marker=mk, ms=6, mfc=colours.get(m, "#555"), mec="white",
+                                  label=m))
+    if with_truth:
+        handles = [Line2D([], [], ls="none", marker="o", ms=6, mfc=c, mec="white", label=lab)
+                   for c, lab in ((C_OK, "correct model"), (C_WRONG, "wrong model"), (C_FALSE, "on no lamp"))
+                   if lab in groups_seen] + handles
     if score_line is not None:
         (ax.axhline if y == "score" else ax.axvline)(score_line, color="#999", ls="--", lw=1)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    if ax.has_data():
-        ax.legend(fontsize=7, frameon=False, loc="best", ncol=2 if with_truth else 1)
+    if with_truth and handles:     # row 1: the colours, row 2: the markers (legend fills column by column)
+        n_c = len([h for h in handles if not h.get_label().startswith("as ")])
+        cols, marks = handles[:n_c], handles[n_c:]
+        n = max(len(cols), len(marks))
+        blank = Line2D([], [], ls="none", label=" ")
+        cols, marks = cols + [blank] * (n - len(cols)), marks + [blank] * (n - len(marks))
+        handles = [h for pair in zip(cols, marks) for h in pair]
+        ncol = n
+    else:
+        ncol = min(len(handles), 4)
+    if handles:
+        fig.legend(handles=handles, fontsize=7.5, frameon=False, loc="outside upper center", ncol=ncol,
+                   handletextpad=0.1, columnspacing=0.9)
     else:
         ax.text(0.5, 0.5, "no accepted detections", transform=ax.transAxes, ha="center", color="#888")
     return _png(fig, dpi)
@@ -434,8 +539,13 @@ def camera_path_xy(frame_poses: pd.DataFrame | None, extrinsic: np.ndarray | Non
 
 
 def map_figure(spaces: list, lamps: pd.DataFrame, lamp_rows: pd.DataFrame, catalogue, truth: pd.DataFrame | None,
-               matches: list, dpi: int, path_xy: np.ndarray | None = None) -> bytes:
-    """Top-down (x right, y up, m) map of the Spaces, fused lamps, ground-truth lamps and the camera path."""
+               matches: list, dpi: int, path_xy: np.ndarray | None = None,
+               outside_m: dict | None = None) -> bytes:
+    """Top-down (x right, y up, m) map of the Spaces, fused lamps, ground-truth lamps and the camera path.
+
+    ``outside_m`` {lamp_id: distance to the nearest Space, m}: lamps outside every Space, ringed
+    in red and labelled with that distance."""
+    outside_m = outside_m or {}
     models = list(getattr(catalogue, "models", {}) or {})
     colours = _model_colours(models)
     cat_models = getattr(catalogue, "models", {}) or {}
@@ -450,11 +560,12 @@ def map_figure(spaces: list, lamps: pd.DataFrame, lamp_rows: pd.DataFrame, catal
     if path_xy is not None and len(path_xy):
         pts.append(path_xy)
     allp = np.concatenate(pts) if pts else np.zeros((1, 2))
-    lo, hi = allp.min(0) - 0.5, allp.max(0) + 0.5
+    pad = np.array([1.5 if outside_m else 0.5, 0.5])      # room for the "outside" labels
+    lo, hi = allp.min(0) - pad, allp.max(0) + pad
     span = np.maximum(hi - lo, 1.0)
     w = 9.0
-    h = float(np.clip(w * span[1] / span[0], 2.5, 12.0)) + 0.6
-    fig = _figure(w, h)
+    h = float(np.clip(6.6 * span[1] / span[0], 2.5, 12.0)) + 0.8     # axes ≈ 6.6 in wide beside the legend
+    fig = Figure(figsize=(w, h))
     ax = fig.add_subplot()
     ax.set_aspect("equal")
     fills = ["#eef3f8", "#f6f1e7", "#eef6ee", "#f5eef5", "#f4f4ea"]
@@ -487,21 +598,32 @@ def map_figure(spaces: list, lamps: pd.DataFrame, lamp_rows: pd.DataFrame, catal
             ax.add_patch(MplPolygon(c, closed=True, fc=col, ec=col, alpha=0.85, lw=1.5, zorder=3))
         else:
             ax.scatter([r.tx], [r.ty], c=col, s=20, zorder=3)
-        ax.text(r.tx, r.ty + 0.15, str(r.lamp_id), fontsize=8, ha="center", va="bottom", color="#333", zorder=6)
+        if int(r.lamp_id) in outside_m:
+            ax.scatter([r.tx], [r.ty], s=420, facecolors="none", edgecolors=C_WRONG, linewidths=1.3, linestyle="--",
+                       zorder=5)
+            d = outside_m[int(r.lamp_id)]
+            ax.text(r.tx, r.ty + 0.45, f"{r.lamp_id}: outside" + (f", {d:.1f} m" if d is not None and d == d else ""),
+                    fontsize=8, ha="center", va="bottom", color=C_WRONG, zorder=6)
+        else:
+            ax.text(r.tx, r.ty + 0.15, str(r.lamp_id), fontsize=8, ha="center", va="bottom", color="#333", zorder=6)
     if truth is not None:
         for i, j, _ in matches:
             ax.plot([lamps["tx"].iloc[i], truth["x"].iloc[j]], [lamps["ty"].iloc[i], truth["y"].iloc[j]],
                     color="#222", lw=0.6, zorder=4)
     handles = [MplPolygon(np.zeros((3, 2)), fc=colours[m], ec=colours[m], label=f"lamp {m}") for m in models
                if len(lamps) and (lamps["model_id"] == m).any()] + handles
+    if outside_m:
+        from matplotlib.lines import Line2D
+        handles.append(Line2D([], [], ls="none", marker="o", ms=11, mfc="none", mec=C_WRONG, mew=1.3,
+                              label="outside every Space"))
     if handles:
-        ax.legend(handles=handles, fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        ax.legend(handles=handles, fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.spines[["top", "right"]].set_visible(False)
-    return _png(fig, dpi)
+    return _png(fig, dpi, tight=True)
 
 
 def _bgr(hex_colour: str) -> tuple[int, int, int]:
@@ -510,16 +632,38 @@ def _bgr(hex_colour: str) -> tuple[int, int, int]:
     return (b, g, r)
 
 
+def _label(img: np.ndarray, text: str, anchor: tuple[float, float], bg: tuple[int, int, int],
+           placed: list[tuple[int, int, int, int]], scale: float = 0.45) -> None:
+    """Text on a filled box near ``anchor`` (x centre, y bottom), moved down past boxes already placed.
+
+    OpenCV has no label placement: a greedy shift keeps the labels of neighbouring detections
+    from overprinting each other (they did with plain outlined text)."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    w, h = tw + 6, th + base + 4
+    H, W = img.shape[:2]
+    x = int(np.clip(anchor[0] - w / 2, 0, max(W - w, 0)))
+    y = int(np.clip(anchor[1] - h, 0, max(H - h, 0)))
+    for _ in range(40):
+        if not any(x < a[2] and a[0] < x + w and y < a[3] and a[1] < y + h for a in placed):
+            break
+        y = y + h + 1 if y + 2 * h + 1 <= H else max(y - 2 * h - 1, 0)
+    placed.append((x, y, x + w, y + h))
+    cv2.rectangle(img, (x, y), (x + w - 1, y + h - 1), bg, -1)
+    cv2.putText(img, text, (x + 3, y + h - base - 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
 def gallery_image(frame: np.ndarray, candidates: pd.DataFrame, rois: pd.DataFrame, detections: pd.DataFrame,
                   templates, camera, models: list[str]) -> np.ndarray:
-    """One frame (BGR) with blob polygons (yellow: kept hypothesis, grey dashed look: rejected),
-    ROIs (cyan boxes) and the refined model edges of each detection (model colour; thin when
-    rejected) with its model and score."""
+    """One frame (BGR) with blob polygons (yellow: a kept pose hypothesis, grey: none kept), ROIs
+    (cyan boxes) and the refined model edges of each detection: accepted ones thick in the model's
+    colour with a label ``model score`` (label box green = correct model, red = wrong model, grey =
+    on no lamp when ``detections`` has the ground-truth columns ``gt_model_id, correct``; dark
+    otherwise), rejected ones thin and dimmed with a small ``rejected score`` label."""
     from lampflow.stages.tensors import project_template
     from lampflow.templatedb import nearest_views, view_slice
 
     img = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR) if frame.ndim == 2 else frame.copy()
-    img = (img.astype(np.float32) * 0.75).astype(np.uint8)     # dim a little: overlays read better
+    img = (img.astype(np.float32) * 0.7).astype(np.uint8)      # dim a little: overlays read better
     colours = _model_colours(models)
     for r in (rois.itertuples(index=False) if len(rois) else []):
         cv2.rectangle(img, (int(r.x0), int(r.y0)), (int(r.x1) - 1, int(r.y1) - 1), (230, 200, 40), 1, cv2.LINE_AA)
@@ -531,10 +675,16 @@ def gallery_image(frame: np.ndarray, candidates: pd.DataFrame, rois: pd.DataFram
             col = (40, 220, 255) if kept else (150, 150, 150)
             cv2.polylines(img, [np.round(poly).astype(np.int32)], True, col, 1, cv2.LINE_AA)
     names = set(templates.attrs.get("", {}).get("models", [])) if templates is not None else set()
-    for r in (detections.itertuples(index=False) if len(detections) else []):
+    with_truth = len(detections) and "correct" in detections
+    labels = []
+    # rejected first: accepted edges and labels are drawn over them
+    order = detections.sort_values("accepted", kind="stable") if len(detections) else detections
+    for r in (order.itertuples(index=False) if len(order) else []):
         T = pose_from_row(r._asdict())
-        col = _bgr(colours.get(str(r.model_id), "#ffffff"))
         accepted = bool(r.accepted)
+        col = _bgr(colours.get(str(r.model_id), "#ffffff"))
+        if not accepted:
+            col = tuple(int(0.45 * c + 0.55 * 140) for c in col)
         segs = np.zeros((0, 4))
         if str(r.model_id) in names:
             db = templates.subtree(f"models/{r.model_id}")
@@ -544,14 +694,25 @@ def gallery_image(frame: np.ndarray, candidates: pd.DataFrame, rois: pd.DataFram
             for s in np.round(segs).astype(np.int32):
                 cv2.line(img, (int(s[0]), int(s[1])), (int(s[2]), int(s[3])), col, 2 if accepted else 1, cv2.LINE_AA)
         uv = segs.reshape(-1, 2) if len(segs) else camera.project(T, np.zeros((1, 3)))
-        if np.all(np.isfinite(uv)):
-            label = f"{r.model_id} {float(r.score):.2f}" + ("" if accepted else " rejected")
-            top = float(uv[:, 1].min()) - 6          # above the drawn model, below it when at the top
-            if top < 14:
-                top = float(uv[:, 1].max()) + 16
-            org = (int(np.clip(uv[:, 0].mean() - 40, 2, img.shape[1] - 130)), int(np.clip(top, 14, img.shape[0] - 4)))
-            cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, col, 1, cv2.LINE_AA)
+        if not np.all(np.isfinite(uv)):
+            continue
+        if accepted:
+            text, bg = f"{r.model_id} {float(r.score):.2f}", (40, 40, 40)
+            if with_truth:
+                gm = str(r.gt_model_id) if r.gt_model_id is not None else ""
+                if bool(r.correct):
+                    bg = (75, 157, 46)
+                elif gm:
+                    text, bg = text + f" (true {gm})", (61, 61, 212)
+                else:
+                    text, bg = text + " (no lamp)", (110, 110, 110)
+            labels.append((0, text, bg, uv))
+        else:
+            labels.append((1, f"{r.model_id} {float(r.score):.2f} rejected", (60, 60, 60), uv))
+    placed: list = []
+    for rank, text, bg, uv in sorted(labels, key=lambda x: x[0]):      # accepted labels get the best spots
+        _label(img, text, (float(uv[:, 0].mean()), float(uv[:, 1].min()) - 3), bg, placed,
+               0.45 if rank == 0 else 0.38)
     return img
 
 
@@ -572,7 +733,7 @@ main{max-width:1180px;margin:0 auto;padding:20px 28px 40px}
 section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);padding:18px 22px;margin:0 0 18px}
 h2{font-size:17px;margin:0 0 12px;color:#1f2d3d}
 .cards{display:flex;flex-wrap:wrap;gap:12px;margin:0 0 18px}
-.card{flex:1 1 150px;background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);padding:12px 16px}
+.card{flex:1 1 110px;background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);padding:12px 16px}
 .card .v{font-size:26px;font-weight:650;color:#1f2d3d}
 .card .l{font-size:12px;color:#667;text-transform:uppercase;letter-spacing:.04em}
 .card .s{font-size:12px;color:#889}
@@ -581,13 +742,16 @@ th,td{padding:5px 10px;border-bottom:1px solid #e8ebef;text-align:right}
 th{background:#f2f4f7;font-weight:600;color:#33414f}
 td:first-child,th:first-child,th.l{text-align:left}
 td.l{text-align:left}
+td.nw{white-space:nowrap}
 tr.tot td{font-weight:650;border-top:2px solid #cfd6de}
+tr.out td{background:#fdf1f1}
+tr.rec td{color:#889}
 .ok{color:#2e9d4b;font-weight:600}.bad{color:#d43d3d;font-weight:600}
 .grid{display:flex;flex-wrap:wrap;gap:14px;align-items:flex-start}
 .grid figure{margin:0;flex:1 1 340px}
 figure img{max-width:100%;height:auto;display:block}
 figcaption{font-size:12.5px;color:#667;margin-top:4px}
-.gallery{display:grid;grid-template-columns:repeat(auto-fill,minmax(340px,1fr));gap:12px}
+.gallery{display:grid;grid-template-columns:repeat(auto-fill,minmax(480px,1fr));gap:12px}
 .gallery figure{margin:0}
 .gallery img{width:100%;border-radius:4px}
 .note{font-size:13px;color:#667}
@@ -617,6 +781,7 @@ def index_html(metrics: dict, figs: dict[str, bytes], gallery: list[tuple[int, b
     colours = _model_colours(list(models))
     gt = metrics.get("ground_truth")
     fr, pl, tot = metrics["frames"], metrics["pipeline"], metrics["totals"]
+    space_names = {r["space_id"]: r["name"] or r["space_id"] for r in metrics["inventory"]}
     E = html.escape
     parts = ['<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">',
              '<meta name="viewport" content="width=device-width,initial-scale=1">',
@@ -643,17 +808,24 @@ def index_html(metrics: dict, figs: dict[str, bytes], gallery: list[tuple[int, b
                   _card(_fmt(D["recall"]), "per-frame recall", f'precision {_fmt(D["precision"])}')]
     parts.append('<div class="cards">' + "".join(cards) + "</div>")
 
-    # inventory
+    # inventory: one row per model found or true in the Space (a true model never found shows as 0)
     rows = []
     for r in metrics["inventory"]:
-        for k, (m, n) in enumerate(sorted(r["by_model"].items()) or [("", 0)]):
+        tbm = r["truth_by_model"] or {}
+        ms = sorted(set(r["by_model"]) | set(tbm)) or [""]
+        outside = r["space_id"] == ""
+        head = (f'<b class="bad">{E(r["name"])}</b><br><span class="note">see <a href="#lamps">the lamp list</a></span>'
+                if outside else f'<b>{E(r["name"] or r["space_id"])}</b><br><span class="note">{E(r["space_id"])}</span>')
+        head += f'<br><span class="note">{r["lamps"]} found' + (f' · {r["truth"]} true' if r["truth"] is not None
+                                                                else "") + "</span>"
+        for k, m in enumerate(ms):
+            n = r["by_model"].get(m, 0)
             meta = models[m].meta if m in models else {}
             truth = ""
             if r["truth"] is not None:
-                t = (r["truth_by_model"] or {}).get(m, 0) if m else 0
+                t = tbm.get(m, 0)
                 truth = f'<span class="{"ok" if t == n else "bad"}">{t}</span>'
-            rows.append("<tr>" + (f'<td class="l" rowspan="{max(len(r["by_model"]), 1)}"><b>{E(r["name"] or r["space_id"] or "—")}</b>'
-                                  f'<br><span class="note">{E(r["space_id"])}</span></td>' if k == 0 else "")
+            rows.append("<tr>" + (f'<td class="l" rowspan="{len(ms)}">{head}</td>' if k == 0 else "")
                         + (f'<td class="l"><span class="sw" style="background:{colours.get(m, "#999")}"></span>{E(m)}'
                            f'<br><span class="note">{E(str(meta.get("name", "")))}</span></td>' if m else '<td class="l">—</td>')
                         + f"<td>{n}</td>" + (f"<td>{truth}</td>" if gt else "")
@@ -664,12 +836,78 @@ def index_html(metrics: dict, figs: dict[str, bytes], gallery: list[tuple[int, b
                  + (f'<td>{gt["lamps"]["n_truth"]}</td>' if gt else "")
                  + f'<td>{tot["power_w"]:.0f}</td><td>{tot["lumens"]:,.0f}</td></tr></table></section>')
 
+    lamp_recs = metrics.get("lamps") or []
+    n_out = sum(1 for r in lamp_recs if r["space_id"] == "")
     if "map.png" in figs:
         parts.append('<section><h2>Map</h2><figure>' + _img(figs["map.png"], "top-down map")
                      + "<figcaption>Top-down view of the building's Spaces. Filled outlines: fused lamps "
                        "(emitter, coloured by model, with lamp id); grey line: camera path"
                      + ("; ×: ground-truth lamps (black: found, joined to their fused lamp; red: not found)" if gt else "")
+                     + (f"; <b class=\"bad\">red dashed rings: the {n_out} fused lamp{'s' if n_out != 1 else ''} "
+                        "outside every Space</b> (with the distance to the nearest Space): not in any Space's "
+                        "inventory; usually false detections" if n_out else "")
                      + ".</figcaption></figure></section>")
+    if lamp_recs:
+        status = {"matched": ("ok", "matched"), "duplicate": ("bad", "duplicate"), "false": ("bad", "no true lamp")}
+        rows = []
+        for r in lamp_recs:
+            out = r["space_id"] == ""
+            where = (f'<span class="bad">outside every Space ({_fmt(r["outside_m"], "{:.1f} m")} away)</span>' if out
+                     else E(space_names.get(r["space_id"], r["space_id"])))
+            t = ""
+            if gt:
+                cls, word = status.get(r["truth"], ("", "–"))
+                t = f'<td class="l"><span class="{cls}">{word}</span>'
+                if r["truth_lamp_id"] is not None:
+                    wrong = r["truth"] == "matched" and r["truth_model_id"] != r["model_id"]
+                    t += (f' {E(r["truth_lamp_id"])} (<span class="{"bad" if wrong else ""}">'
+                          f'{E(r["truth_model_id"])}</span>)')
+                t += (f'</td><td>{_fmt(r["position_error_m"], "{:.2f}")}</td>'
+                      f'<td>{_fmt(r["orientation_error_deg"], "{:.1f}")}</td>')
+            tr = '<tr class="out">' if out else "<tr>"
+            rows.append(f'{tr}<td>{r["lamp_id"]}</td><td class="l nw">'
+                        f'<span class="sw" style="background:{colours.get(r["model_id"], "#999")}"></span>'
+                        f'{E(r["model_id"])}</td><td class="l">{where}</td>'
+                        f'<td>{r["x"]:.2f}</td><td>{r["y"]:.2f}</td><td>{r["z"]:.2f}</td><td>{r["score"]:.2f}</td>'
+                        f'<td>{r["n_detections"]}</td>{t}</tr>')
+        parts.append('<section id="lamps"><h2>Fused lamps</h2><table><tr><th>lamp</th><th class="l">model</th>'
+                     '<th class="l">Space</th><th>x (m)</th><th>y (m)</th><th>z (m)</th><th>score</th>'
+                     '<th>detections</th>'
+                     + ('<th class="l">ground truth (true model)</th><th>position error (m)</th>'
+                        '<th>orientation error (°)</th>' if gt else "")
+                     + "</tr>" + "".join(rows) + '</table><p class="note">As in <a href="lamps.csv">lamps.csv</a>. '
+                     "Score: mean D²CO score of the lamp's detections."
+                     + (" Ground truth: <i>matched</i> one-to-one with a true lamp within "
+                        f'{metrics["params"]["lamp_match_distance_m"]} m; <i>duplicate</i>: a second fused lamp on an '
+                        "already matched true lamp; <i>no true lamp</i>: none that near (a false lamp). Orientation "
+                        "error up to the emitter's symmetry." if gt else "") + "</p></section>")
+    if gt:
+        L = gt["lamps"]
+        pe, oe = L["position_error_m"], L["orientation_error_deg"]
+        parts.append(
+            '<section><h2>Fused lamps against ground truth</h2><table><tr><th>measure</th><th>value</th>'
+            '<th class="l">definition</th></tr>'
+            + "".join(f'<tr><td>{a}</td><td>{b}</td><td class="l note">{c}</td></tr>' for a, b, c in (
+                ("true lamps", L["n_truth"], f'{L["n_observable"]} of them observable (should be found in at least '
+                                              "one frame)"),
+                ("fused lamps", L["n_fused"], f"{n_out} outside every Space"),
+                ("matched", L["n_matched"], f'one-to-one within {metrics["params"]["lamp_match_distance_m"]} m'),
+                ("recall", _fmt(L["recall"]), f'matched / true lamps; of the observable ones: '
+                                              f'{_fmt(L["recall_observable"])}'),
+                ("precision", _fmt(L["precision"]), "matched / fused lamps"),
+                ("duplicates", L["duplicates"], "fused lamps on an already matched true lamp"),
+                ("model accuracy", _fmt(L["model_accuracy"]), "matched lamps with the true model"),
+                ("position error (m)", _fmt(pe["median"], "{:.3f}"),
+                 f'median; mean {_fmt(pe["mean"], "{:.3f}")}, p95 {_fmt(pe["p95"], "{:.3f}")}, '
+                 f'max {_fmt(pe["max"], "{:.3f}")}'),
+                ("orientation error (°)", _fmt(oe["median"], "{:.1f}"),
+                 f'median; mean {_fmt(oe["mean"], "{:.1f}")}, p95 {_fmt(oe["p95"], "{:.1f}")}, '
+                 f'max {_fmt(oe["max"], "{:.1f}")}'),
+                ("Spaces with the true count", f'{L["spaces_correct"]} / {L["spaces_total"]}',
+                 "per-Space lamp counts equal to the truth (inventory above)"),
+                ("… and the true count per model", f'{L["spaces_correct_by_model"]} / {L["spaces_total"]}',
+                 "every model's count in the Space equal to the truth")))
+            + "</table></section>")
     if gt:
         I = gt["identification"]
         parts.append('<section><h2>Identification</h2><div class="grid">'
@@ -692,9 +930,13 @@ def index_html(metrics: dict, figs: dict[str, bytes], gallery: list[tuple[int, b
                      + "</figcaption></figure>")
     parts.append("</div></section>")
     if gallery:
-        parts.append('<section><h2>Sample frames</h2><p class="note">Yellow: blob polygons with a kept pose '
-                     'hypothesis (grey: rejected); cyan: regions of interest where the distance tensors are '
-                     'computed; coloured: refined model edges (D²CO pose) with model and score.</p><div class="gallery">')
+        parts.append('<section><h2>Sample frames</h2><p class="note">Cyan boxes: regions of interest where the '
+                     'distance tensors are computed; yellow outlines: blobs with a kept pose hypothesis (grey: none '
+                     'kept); thick coloured lines: the refined model edges (D²CO pose) of accepted detections, in the '
+                     "model's colour, labelled with model and score"
+                     + (" — label green: correct model, red: wrong model (true model in brackets), grey: on no "
+                        f"lamp (no true emitter overlaps it with IoU ≥ {metrics['params']['match_iou']})" if gt else "")
+                     + '; thin dimmed lines: rejected detections.</p><div class="gallery">')
         for fid, png in gallery:
             parts.append("<figure>" + _img(png, f"frame {fid}") + f"<figcaption>frame {fid}</figcaption></figure>")
         parts.append("</div></section>")
@@ -801,20 +1043,23 @@ def build_reports(detections: pd.DataFrame, candidates: pd.DataFrame, rois: pd.D
     figs["scatter_angle_score.png"] = scatter_figure(sc, "elevation_deg", "score",
                                                      "angle of view to the ceiling plane (°)", "score", models,
                                                      with_truth, dpi, float(p["confidence_score"]))
+    lamp_recs = lamp_list(lamps, assignments, truth, matches, catalogue, float(p["lamp_match_distance_m"]))
     if spaces or len(lamps) or truth is not None:
         figs["map.png"] = map_figure(spaces, lamps.reset_index(drop=True), lamp_rows, catalogue, truth, matches, dpi,
-                                     camera_path_xy(frame_poses, extrinsic))
+                                     camera_path_xy(frame_poses, extrinsic),
+                                     {r["lamp_id"]: r["outside_m"] for r in lamp_recs if r["space_id"] == ""})
 
     gallery = []
     for fid in sorted(frame_samples or {}):
         def of(df):
             return df[df["frame_id"] == fid].drop(columns="frame_id") if len(df) else df
-        img = gallery_image(np.asarray(frame_samples[fid]), of(cand), of(rois), of(det), templates, camera, models)
+        img = gallery_image(np.asarray(frame_samples[fid]), of(cand), of(rois), of(out_det), templates, camera,
+                            models)
         png = _encode_png(img)
         gallery.append((int(fid), png))
         files[f"gallery_{int(fid)}.png"] = png
 
-    metrics = {"frames": frames, "pipeline": pipeline, "inventory": inv, "totals": totals,
+    metrics = {"frames": frames, "pipeline": pipeline, "inventory": inv, "totals": totals, "lamps": lamp_recs,
                "ground_truth": gt_metrics, "params": {k: p[k] for k in sorted(p)}}
     metrics = _clean(metrics)
     files.update(figs)
@@ -833,8 +1078,13 @@ TENSOR_STEPS = ("edge", "dist", "rec", "integ", "smth", "total")
 
 
 def _tensor_comparison(rois: pd.DataFrame, frame_samples: dict, records: dict, params: dict) -> dict:
-    """Paper Tables 3 and 4 on the sample frames: whole-image tensors (timed here) vs the ROIs."""
+    """Paper Tables 3 and 4 on the sample frames: whole-image tensors vs the frame's ROIs.
+
+    Both are timed here, one after the other in this process (the ROIs once sequentially and once
+    in ``parallel_rois`` threads: the PAR column), so the two columns share the machine's load; the
+    ROI times the tensors stage recorded during the run are reported alongside."""
     from lampflow import chamfer
+    from lampflow.stages.tensors import build_roi_tensors
 
     opts = {"n_bins": int(params["n_bins"]), "truncate_px": float(params["truncate_px"]),
             "penalty_px_per_bin": float(params["penalty_px_per_bin"]), "dt_mask": params["dt_mask"],
@@ -845,32 +1095,47 @@ def _tensor_comparison(rois: pd.DataFrame, frame_samples: dict, records: dict, p
         t = fr[fr["stage"] == "tensors"]
         stage_s = dict(zip(t["frame_id"].astype(int), t["seconds"].astype(float)))
     samples = []
-    if frame_samples:   # warm-up on a small crop: compiled kernels are loaded before anything is timed
-        first = np.asarray(frame_samples[sorted(frame_samples)[0]])
-        chamfer.build_tensors(first, (0, 0, min(64, first.shape[1]), min(64, first.shape[0])), **opts)
+    if frame_samples:   # warm-up, untimed: compiled kernels loaded and buffers touched before anything is timed
+        chamfer.build_tensors(np.asarray(frame_samples[sorted(frame_samples)[0]]), None, **opts)
+
+    def tensor_mb(nb):
+        return (nb["dt3"] + nb["idt3"] + nb["smooth"]) / 2**20
+
     for fid in sorted(frame_samples or {})[: int(params["whole_image_frames"])]:
         img = np.asarray(frame_samples[fid])
         T = chamfer.build_tensors(img, None, **opts)
-        nb = T.nbytes
         whole = {f"{k}_ms": float(T.timings_ms[k]) for k in TENSOR_STEPS}
-        whole.update(mb=(nb["dt3"] + nb["idt3"] + nb["smooth"]) / 2**20, pixels=int(img.shape[0] * img.shape[1]))
-        r = rois[rois["frame_id"] == fid] if len(rois) else rois
-        roi = None
-        if len(r):
-            roi = {f"{k}_ms": float(r[f"{k}_ms"].sum()) for k in TENSOR_STEPS}
-            roi.update(n=int(len(r)), mb=float((r["bytes_dt3"] + r["bytes_idt3"] + r["bytes_smooth"]).sum()) / 2**20,
-                       pixels=int(((r["x1"] - r["x0"]) * (r["y1"] - r["y0"])).sum()))
-        samples.append({"frame_id": int(fid), "whole": whole, "rois": roi,
-                        "stage_ms": 1e3 * stage_s[int(fid)] if int(fid) in stage_s else None})
+        whole.update(mb=tensor_mb(T.nbytes), pixels=int(img.shape[0] * img.shape[1]))
         del T
+        r = rois[rois["frame_id"] == fid] if len(rois) else rois
+        recorded = now = None
+        if len(r):
+            recorded = {f"{k}_ms": float(r[f"{k}_ms"].sum()) for k in TENSOR_STEPS}
+            recorded.update(n=int(len(r)), mb=float((r["bytes_dt3"] + r["bytes_idt3"] + r["bytes_smooth"]).sum()) / 2**20,
+                            pixels=int(((r["x1"] - r["x0"]) * (r["y1"] - r["y0"])).sum()),
+                            stage_ms=1e3 * stage_s[int(fid)] if int(fid) in stage_s else None)
+            boxes = [tuple(int(v) for v in b) for b in r[["x0", "y0", "x1", "y1"]].to_numpy()]
+            Ts = build_roi_tensors(img, boxes, opts, 1)
+            now = {f"{k}_ms": float(sum(t.timings_ms[k] for t in Ts)) for k in TENSOR_STEPS}
+            now.update(n=len(boxes), mb=float(sum(tensor_mb(t.nbytes) for t in Ts)), pixels=recorded["pixels"])
+            del Ts
+            t0 = time.perf_counter()
+            Ts = build_roi_tensors(img, boxes, opts, int(params["parallel_rois"]))
+            now["par_ms"] = 1e3 * (time.perf_counter() - t0)
+            del Ts
+        samples.append({"frame_id": int(fid), "whole": whole, "rois": now, "rois_recorded": recorded})
     with_roi = [s for s in samples if s["rois"]]
     mw = float(np.mean([s["whole"]["total_ms"] for s in with_roi])) if with_roi else float("nan")
     mr = float(np.mean([s["rois"]["total_ms"] for s in with_roi])) if with_roi else float("nan")
+    mp = float(np.mean([s["rois"]["par_ms"] for s in with_roi])) if with_roi else float("nan")
+    mrec = float(np.mean([s["rois_recorded"]["total_ms"] for s in with_roi])) if with_roi else float("nan")
     per_frame = {}
     if len(rois):
         per_frame = {int(k): float(v) for k, v in rois.groupby("frame_id")["total_ms"].sum().items()}
     all_whole = [s["whole"]["total_ms"] for s in samples]
-    return {"samples": samples, "mean_whole_ms": mw, "mean_rois_ms": mr, "ratio": _ratio(mr, mw) if with_roi else None,
+    return {"samples": samples, "mean_whole_ms": mw, "mean_rois_ms": mr, "mean_rois_par_ms": mp,
+            "mean_rois_recorded_ms": mrec, "ratio": _ratio(mr, mw) if with_roi else None,
+            "ratio_par": _ratio(mp, mw) if with_roi else None,
             "mean_whole_all_samples_ms": float(np.mean(all_whole)) if all_whole else None, "per_frame": per_frame}
 
 
@@ -887,33 +1152,40 @@ def _stage_table(records: dict) -> dict:
             "frame_p95_ms": float(np.percentile(f, 95)) if f.size else None,
             "frame_mean_ms": float(f.mean()) if f.size else None,
             "peak_rss_mb": float(g["peak_rss_bytes"].max()) / 2**20 if g["peak_rss_bytes"].notna().any() else None,
+            "rss_growth_mb": (float(g["rss_growth_bytes"].max()) / 2**20
+                              if "rss_growth_bytes" in g and g["rss_growth_bytes"].notna().any() else None),
             "bytes": int(g["bytes"].sum()), "runs": int(g["run_id"].nunique())}
     return out
 
 
 def tensor_time_figure(per_frame: dict, records: dict, comparison: dict, dpi: int) -> bytes:
     """Per-frame tensor time (the paper's Fig. "times"): ROIs summed, stage wall time, whole image."""
-    fig = _figure(9.0, 3.3)
+    fig = _figure(9.0, 3.8)
     ax = fig.add_subplot()
     _style(ax)
     if per_frame:
         f = np.array(sorted(per_frame))
-        ax.plot(f, [per_frame[k] for k in f], "o-", ms=3, lw=1, color="#3b7dd8", label="ROIs, sum of ROI times")
+        ax.plot(f, [per_frame[k] for k in f], "o-", ms=3, lw=1, color="#3b7dd8", label="ROIs, sum of ROI times (run)")
     fr = records.get("frames")
     if fr is not None and len(fr):
         t = fr[fr["stage"] == "tensors"].sort_values("frame_id")
         if len(t):
             ax.plot(t["frame_id"], t["seconds"] * 1e3, "-", lw=1, color="#f0a030",
-                    label="tensors stage per frame (parallel ROIs)")
+                    label="tensors stage per frame (parallel ROIs, run)")
     s = comparison["samples"]
     if s:
         ax.scatter([x["frame_id"] for x in s], [x["whole"]["total_ms"] for x in s], marker="s", s=30, color="#d43d3d",
-                   zorder=3, label="whole image (sample frames)")
+                   zorder=3, label="whole image (samples, report time)")
+        r = [x for x in s if x["rois"]]
+        if r:
+            ax.scatter([x["frame_id"] for x in r], [x["rois"]["total_ms"] for x in r], marker="s", s=30,
+                       facecolors="white", edgecolors="#3b7dd8", lw=1.5, zorder=3,
+                       label="ROIs (samples, report time)")
     ax.set_xlabel("frame")
     ax.set_ylabel("DT3 + IDT3 time (ms)")
     ax.set_yscale("symlog", linthresh=10)
     if ax.has_data():
-        ax.legend(fontsize=8, frameon=False)
+        fig.legend(*ax.get_legend_handles_labels(), fontsize=8, frameon=False, loc="outside lower center", ncol=2)
     return _png(fig, dpi)
 
 
@@ -926,47 +1198,72 @@ def timing_html(doc: dict, plot: bytes) -> bytes:
     rows = "".join(
         f'<tr><td>{E(s)}</td><td>{v["entries"]}</td><td>{v["frames"]}</td><td>{f(v["total_s"], "{:.2f}")}</td>'
         f'<td>{f(v["frame_median_ms"])}</td><td>{f(v["frame_p95_ms"])}</td><td>{f(v["peak_rss_mb"], "{:.0f}")}</td>'
+        f'<td>{f(v.get("rss_growth_mb"), "{:.0f}")}</td>'
         f'<td>{v["bytes"] / 2**20:.2f}</td><td>{v["runs"]}</td></tr>' for s, v in st.items())
     total_s = sum(v["total_s"] for v in st.values())
+    plan_mb = sum(v["bytes"] for v in st.values()) / 2**20
     T = doc["tensors"]
     hdr = "".join(f"<th>{k.capitalize() if k != 'total' else 'TOTAL'}</th>" for k in TENSOR_STEPS)
     t3 = []
     for s in T["samples"]:
-        w, r = s["whole"], s["rois"]
-        t3.append(f'<tr><td rowspan="2"><b>frame {s["frame_id"]}</b></td><td class="l">Whole</td>'
+        w, r, rec = s["whole"], s["rois"], s["rois_recorded"]
+        n_rows = 3 if rec else 2
+        t3.append(f'<tr><td rowspan="{n_rows}"><b>frame {s["frame_id"]}</b></td><td class="l">Whole</td>'
                   + "".join(f'<td>{w[f"{k}_ms"]:.2f}</td>' for k in TENSOR_STEPS) + "<td>–</td></tr>")
         t3.append('<tr><td class="l">ROIs' + (f' ({r["n"]})' if r else "") + "</td>"
-                  + ("".join(f'<td>{r[f"{k}_ms"]:.2f}</td>' for k in TENSOR_STEPS) if r
-                     else '<td colspan="6" class="l note">no ROI in this frame</td>')
-                  + f'<td>{f(s["stage_ms"], "{:.2f}")}</td></tr>')
-    t4h = "".join(f'<th>frame {s["frame_id"]}</th>' for s in T["samples"])
+                  + ("".join(f'<td>{r[f"{k}_ms"]:.2f}</td>' for k in TENSOR_STEPS) + f'<td>{r["par_ms"]:.2f}</td>' if r
+                     else '<td colspan="7" class="l note">no ROI in this frame</td>') + "</tr>")
+        if rec:
+            t3.append('<tr class="rec"><td class="l">ROIs, in the run</td>'
+                      + "".join(f'<td>{rec[f"{k}_ms"]:.2f}</td>' for k in TENSOR_STEPS)
+                      + f'<td>{f(rec["stage_ms"], "{:.2f}")}</td></tr>')
+    t4h = "".join(f'<th>ROIs, frame {s["frame_id"]}</th>' for s in T["samples"])
     whole_mb = T["samples"][0]["whole"]["mb"] if T["samples"] else None
     t4 = "".join(f'<td>{s["rois"]["mb"]:.2f}</td>' if s["rois"] else "<td>–</td>" for s in T["samples"])
-    ratio = T["ratio"]
+    ratio, ratio_par = T["ratio"], T.get("ratio_par")
+    peak = max((v["peak_rss_mb"] for v in st.values() if v["peak_rss_mb"] is not None), default=None)
     parts = ['<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>lampflow — timing and memory</title>',
              f"<style>{CSS}</style></head><body><header><h1>Timing and memory</h1>"
-             '<p>measured on this run · <a style="color:#cfe0ff" href="index.html">back to the report</a></p></header><main>',
-             '<div class="cards">' + _card(f"{total_s:.1f} s", "stage time, all entries", "sum of cached entries' times")
-             + _card(f'{doc["cache_bytes"] / 2**20:.1f} MB', "cache on disk")
+             '<p>from the cache\'s records of this run · <a style="color:#cfe0ff" href="index.html">back to the report'
+             '</a> (frames processed and skipped, with the reasons: its <i>Frames</i> section)'
+             + (f' · load average at report time {doc["load_average"][0]:.2f} on {doc["cpu_count"]} CPUs'
+                if doc.get("load_average") else "") + '</p></header><main>',
+             '<div class="cards">' + _card(f"{total_s:.1f} s", "stage time, all entries", "sum of the entries' times")
+             + _card(f"{plan_mb:.1f} MB", "this run's cache entries",
+                     f'whole cache directory: {doc["cache_bytes"] / 2**20:.1f} MB')
+             + _card(f(peak, "{:.0f} MB"), "peak RSS", "largest over the entries (see the note below)")
              + _card(f(T["mean_whole_ms"], "{:.0f} ms"), "tensors: whole image", "mean over sample frames with ROIs")
              + _card(f(T["mean_rois_ms"], "{:.0f} ms"), "tensors: ROIs",
-                     f"{ratio:.0%} of the whole image" if ratio is not None and ratio == ratio else "") + "</div>",
+                     (f"{ratio:.0%} of the whole image" if ratio is not None else "")
+                     + (f"; parallel: {ratio_par:.0%}" if ratio_par is not None else "")) + "</div>",
              '<section><h2>Per stage</h2><table><tr><th>stage</th><th>entries</th><th>frames</th><th>total (s)</th>'
-             '<th>median / frame (ms)</th><th>p95 / frame (ms)</th><th>peak RSS (MB)</th><th>on disk (MB)</th>'
+             '<th>median / frame (ms)</th><th>p95 / frame (ms)</th><th>peak RSS (MB)</th><th>own growth (MB)</th>'
+             '<th>on disk (MB)</th>'
              f'<th>runs</th></tr>{rows}</table><p class="note">Times are those of the run that computed each cache '
-             'entry (per-frame times: the stage function on one frame). Peak RSS: the largest resident set of the '
-             'process that computed an entry of the stage. <code>frames</code> is the engine\'s frame check.</p></section>',
+             "entry; per frame: the stage function's time on one frame (median and 95th percentile over the "
+             "frames). <code>frames</code>: frames the stage computed. Peak RSS: the largest resident set, sampled "
+             "every 10 ms, of the process that computed an entry of the stage. It is the whole process's memory: "
+             "when one process (sync and threads schedulers, or a long-lived worker) runs several stages, it includes "
+             "what earlier or concurrent entries still hold, so it bounds the stage's need rather than isolating it. "
+             "Own growth: the largest rise of that RSS during one entry above what the process held when the "
+             "entry started — what the stage itself added (a lower bound: memory freed earlier is reused). "
+             "On disk: the stage's cache entries of this run; <code>runs</code>: distinct runs that computed "
+             "them.</p></section>",
              '<section><h2>Distance tensors per frame</h2><figure>' + _img(plot, "tensor time per frame")
-             + "<figcaption>DT3<sub>V</sub> + IDT3<sub>V</sub> time per frame over the ROIs, the tensors stage's wall "
-               "time per frame, and the whole image on the sample frames (log scale above 10 ms).</figcaption>"
-               "</figure></section>",
+             + "<figcaption>DT3<sub>V</sub> + IDT3<sub>V</sub> time per frame over the ROIs and the tensors stage's "
+               "wall time per frame, as recorded in the run; squares: whole image and ROIs of the sample frames "
+               "timed together at report time (log scale above 10 ms).</figcaption></figure></section>",
              '<section><h2>Whole image vs ROIs (paper Table 3), ms</h2><table><tr><th>image</th><th></th>'
              + hdr + "<th>PAR</th></tr>" + "".join(t3) + '</table><p class="note">Edge: LSD + orientation images, Dist: '
-             "distance transforms, Rec: orientation recursion, Integ: integral images, Smth: D²CO smoothing. Whole "
-             "image: computed now with the tensors stage's parameters; ROIs: as recorded by the tensors stage "
-             "(summed over the frame's ROIs); PAR: the stage's wall time on the frame with parallel ROIs.</p></section>",
-             '<section><h2>Tensor memory (paper Table 4), MB</h2><table><tr><th>Whole</th>' + t4h + "</tr><tr><td>"
-             + f(whole_mb, "{:.2f}") + "</td>" + t4 + "</tr></table></section>",
+             "distance transforms, Rec: orientation recursion, Integ: integral images, Smth: D²CO smoothing. "
+             "<i>Whole</i> and <i>ROIs</i>: timed now, one after the other in one process with the tensors stage's "
+             "parameters (ROIs: summed over the frame's ROIs; PAR: wall time with the ROIs in "
+             f'{doc.get("parallel_rois", 2)} threads), so they share the same machine load. <i>ROIs, in the run</i>: '
+             "as the tensors stage recorded them (PAR: its wall time on the frame), under the run's load.</p>"
+             "</section>",
+             '<section><h2>Tensor memory (paper Table 4), MB</h2><table><tr><th>whole image</th>' + t4h + "</tr><tr><td>"
+             + f(whole_mb, "{:.2f}") + "</td>" + t4 + '</tr></table><p class="note">DT3<sub>V</sub> + '
+             "IDT3<sub>V</sub> + smoothed DT3 (float32) of the whole image and of each frame's ROIs.</p></section>",
              "</main></body></html>"]
     return "\n".join(parts).encode()
 
@@ -988,11 +1285,14 @@ def timing(records: dict, rois: pd.DataFrame, frame_samples: dict, camera, param
     ``{"timing": {"timing.html": …, "timing.json": …, "tensor_times.png": …}}``
     """
     p = {"n_bins": 60, "truncate_px": 30.0, "penalty_px_per_bin": 0.5, "dt_mask": "precise", "min_segment_px": 0.0,
-         "whole_image_frames": 6, "dpi": 100, **(params or {})}
+         "whole_image_frames": 6, "parallel_rois": 2, "dpi": 100, **(params or {})}
     rois = rois if rois is not None and len(rois) else pd.DataFrame({"frame_id": []})
     comparison = _tensor_comparison(rois, frame_samples, records, p)
+    import os
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
     doc = {"cache_bytes": int(records.get("cache_bytes") or 0), "stages": _stage_table(records),
-           "tensors": comparison, "image_size": [int(camera.width), int(camera.height)] if camera is not None else None}
+           "load_average": list(load) if load else None, "cpu_count": os.cpu_count(),
+           "tensors": comparison, "parallel_rois": int(p["parallel_rois"]), "image_size": [int(camera.width), int(camera.height)] if camera is not None else None}
     plot = tensor_time_figure(comparison["per_frame"], records, comparison, int(p["dpi"]))
     doc = _clean(doc)
     return {"timing": {"timing.json": (json.dumps(doc, indent=1) + "\n").encode(), "tensor_times.png": plot,

@@ -111,7 +111,7 @@ def test_metrics_on_constructed_case():
     inputs = constructed_case()
     files = build_reports(**inputs, params={})["report"]
     m = json.loads(files["metrics.json"])
-    assert set(m) == {"frames", "pipeline", "inventory", "totals", "ground_truth", "params"}
+    assert set(m) == {"frames", "pipeline", "inventory", "totals", "lamps", "ground_truth", "params"}
     assert m["frames"] == {"total": 3, "ok": 1, "skipped": 2, "skipped_by_reason": {"after_poses": 1, "decode_error": 1}}
     assert m["pipeline"]["blobs"] == 5 and m["pipeline"]["hypotheses"] == 4 and m["pipeline"]["hypotheses_kept"] == 4
     assert m["pipeline"]["detections"] == 4 and m["pipeline"]["detections_accepted"] == 3
@@ -145,7 +145,22 @@ def test_metrics_on_constructed_case():
     assert inv["S1"]["truth_by_model"] == {"model_1": 1, "model_3": 1, "model_4": 1}
     assert inv[""]["lamps"] == 1 and inv[""]["truth"] == 0
     assert inv["S1"]["power_w"] == pytest.approx(3 * CATALOGUE["model_1"].meta["luminaire_power_w"])
-    assert L["spaces_correct"] == 1 and L["spaces_total"] == 1     # S1: 3 found, 3 true
+    assert L["spaces_correct"] == 1 and L["spaces_total"] == 1     # S1: 3 found, 3 true ...
+    assert L["spaces_correct_by_model"] == 0                         # ... but 3× model_1 against 1 of each
+
+    # per fused lamp: Space, distance outside, what it is against the truth
+    per = {r["lamp_id"]: r for r in m["lamps"]}
+    assert [per[i]["truth"] for i in range(4)] == ["matched", "matched", "duplicate", "false"]
+    assert [per[i]["truth_lamp_id"] for i in range(4)] == ["A", "B", "A", None]
+    assert per[1]["truth_model_id"] == "model_4" and per[1]["model_id"] == "model_1"
+    assert per[0]["position_error_m"] == pytest.approx(0.1) and per[2]["position_error_m"] == pytest.approx(0.3)
+    assert per[0]["orientation_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert [per[i]["outside_m"] for i in range(4)] == [None, None, None, 2.0]
+    page = files["index.html"].decode()
+    assert "outside every Space (2.0 m away)" in page and page.count('<tr class="out">') == 1
+    # the inventory shows a true model that was never found (S1: model_3 and model_4, 0 found)
+    s1 = page[page.index("<b>S1</b>"):page.index("outside every Space")]
+    assert s1.count("<tr>") == 3 and ">model_4<" in s1
 
     lamps_csv = pd.read_csv(io.BytesIO(files["lamps.csv"]), keep_default_na=False)
     assert list(lamps_csv.columns) == ["lamp_id", "model_id", "x", "y", "z", "qx", "qy", "qz", "qw", "score",
@@ -171,19 +186,24 @@ def test_without_ground_truth_metrics_say_so():
 
 
 # ------------------------------------------------------------------------------ whole pipeline
+# a coarse, quick run: the tests check the reports' bookkeeping, not the detector's accuracy
 FAST = """params:
   templates: {view_step_deg: 20.0}
-  refinement: {max_iterations: 20}
+  tensors: {view_neighbours: 2}
+  selection: {depth_search_steps: 0, view_neighbours: 2}
+  refinement: {max_iterations: 10, runner_up_margin: 0.0, max_points: 150}
+  timing: {whole_image_frames: 2}
 """
+N_FRAMES = 8
 
 
 @pytest.fixture(scope="module")
 def run_survey(tmp_path_factory):
-    """A 16-frame rendered demo survey run end to end (sync scheduler)."""
+    """A short rendered demo survey run end to end (sync scheduler)."""
     from lampflow.synth import write_survey
 
     root = tmp_path_factory.mktemp("reports")
-    survey = write_survey("demo", root / "survey", seed=3, frames=16)
+    survey = write_survey("demo", root / "survey", seed=3, frames=N_FRAMES)
     survey.write_text(survey.read_text() + FAST)
     cache, reports = root / "cache", root / "reports"
     rc = lampflow_main(["run", str(survey), "--scheduler", "sync", "--quiet", "--cache", str(cache),
@@ -242,7 +262,7 @@ def test_confusion_matrix_equals_hand_count(run_survey):
 
 
 def test_outputs_and_timing_files(run_survey):
-    survey, _, reports = run_survey
+    survey, cache, reports = run_survey
     names = {p.name for p in reports.iterdir()}
     assert {"lamps.csv", "detections.parquet", "building.xml", "metrics.json", "index.html", "confusion.png",
             "map.png", "timing.html", "timing.json", "tensor_times.png"} <= names
@@ -251,9 +271,19 @@ def test_outputs_and_timing_files(run_survey):
     assert len(lamps) == m["pipeline"]["lamps"] == m["totals"]["lamps"]
     t = json.loads((reports / "timing.json").read_text())
     assert {"candidates", "tensors", "selection", "refinement", "reports"} <= set(t["stages"])
-    assert t["stages"]["tensors"]["frames"] == 16 and t["stages"]["tensors"]["frame_median_ms"] > 0
-    assert t["cache_bytes"] > 0 and t["tensors"]["samples"]
+    assert t["stages"]["tensors"]["frames"] == N_FRAMES and t["stages"]["tensors"]["frame_median_ms"] > 0
+    assert t["cache_bytes"] >= sum(v["bytes"] for v in t["stages"].values()) > 0
+    assert len(t["tensors"]["samples"]) == 2          # timing: {whole_image_frames: 2}
     assert all(s["whole"]["pixels"] == 640 * 480 for s in t["tensors"]["samples"])
+    rois = pd.concat([pd.read_parquet(f) for f in (cache / "objects" / "tensors").glob("*/rois.parquet")])
+    for s in t["tensors"]["samples"]:          # the ROIs timed at report time are the run's ROIs of that frame
+        r = rois[rois["frame_id"] == s["frame_id"]]
+        if len(r):
+            assert s["rois"]["n"] == s["rois_recorded"]["n"] == len(r)
+            assert s["rois_recorded"]["total_ms"] == pytest.approx(r["total_ms"].sum())
+    # every fused lamp is listed, with its Space as in lamps.csv
+    assert [r["lamp_id"] for r in m["lamps"]] == lamps["lamp_id"].tolist()
+    assert [r["space_id"] for r in m["lamps"]] == lamps["space_id"].fillna("").tolist()
 
 
 def _chromium(url: str, tmp: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -293,3 +323,46 @@ def test_report_computes_nothing(run_survey, tmp_path):
     assert run_ids(cache) == before
     assert (out / "index.html").read_bytes() == index
     assert (out / "timing.html").exists()
+
+
+def test_timing_on_constructed_records():
+    """Per-stage statistics from hand-made records; Table 3 / 4 timed on a drawn frame with two ROIs."""
+    import cv2
+    img = np.full((240, 320), 40, np.uint8)
+    cv2.rectangle(img, (30, 40), (110, 90), 230, -1)
+    cv2.rectangle(img, (180, 120), (290, 200), 230, -1)
+    boxes = [(20, 30, 120, 100), (170, 110, 300, 210)]
+    rois = pd.DataFrame([{"frame_id": 7, "roi_id": k, "x0": b[0], "y0": b[1], "x1": b[2], "y1": b[3],
+                          "edge_ms": 1.0, "dist_ms": 2.0, "rec_ms": 3.0, "integ_ms": 4.0, "smth_ms": 5.0,
+                          "total_ms": 15.0, "bytes_dt3": 2**20, "bytes_idt3": 2**20, "bytes_smooth": 2**20}
+                         for k, b in enumerate(boxes)])
+    entries = pd.DataFrame([
+        {"stage": "tensors", "batch": 0, "key": "a", "seconds": 0.5, "peak_rss_bytes": 300 * 2**20,
+         "rss_growth_bytes": 120 * 2**20, "n_frames": 2,
+         "bytes": 1000, "run_id": "r1", "host": "h", "started": 0.0},
+        {"stage": "tensors", "batch": 1, "key": "b", "seconds": 0.7, "peak_rss_bytes": 500 * 2**20,
+         "rss_growth_bytes": 80 * 2**20, "n_frames": 2,
+         "bytes": 3000, "run_id": "r2", "host": "h", "started": 1.0},
+        {"stage": "fusion", "batch": -1, "key": "c", "seconds": 0.1, "peak_rss_bytes": 200 * 2**20,
+         "rss_growth_bytes": 5 * 2**20, "n_frames": 0,
+         "bytes": 10, "run_id": "r2", "host": "h", "started": 2.0}])
+    frames = pd.DataFrame({"stage": ["tensors"] * 4, "frame_id": [5, 6, 7, 8], "seconds": [0.01, 0.02, 0.03, 0.04]})
+    records = {"entries": entries, "frames": frames, "cache_bytes": 123456}
+    out = timing(records, rois, {7: img}, _camera(), {"whole_image_frames": 1})["timing"]
+    doc = json.loads(out["timing.json"])
+    t = doc["stages"]["tensors"]
+    assert (t["entries"], t["frames"], t["runs"], t["bytes"]) == (2, 4, 2, 4000)
+    assert t["total_s"] == pytest.approx(1.2) and t["peak_rss_mb"] == pytest.approx(500)
+    assert t["rss_growth_mb"] == pytest.approx(120)      # the largest own growth, not the largest peak
+    assert t["frame_median_ms"] == pytest.approx(25.0) and t["frame_p95_ms"] == pytest.approx(38.5)
+    assert doc["stages"]["fusion"]["frame_median_ms"] is None and doc["cache_bytes"] == 123456
+    (s,) = doc["tensors"]["samples"]
+    assert s["frame_id"] == 7 and s["whole"]["pixels"] == 320 * 240
+    assert s["rois"]["n"] == 2 and s["rois"]["pixels"] == 100 * 70 + 130 * 100 and s["rois"]["par_ms"] > 0
+    assert s["rois"]["mb"] < s["whole"]["mb"]        # ROI tensors: a fraction of the whole image's
+    assert s["rois_recorded"]["total_ms"] == pytest.approx(30.0) and s["rois_recorded"]["stage_ms"] == pytest.approx(30.0)
+    assert s["rois_recorded"]["mb"] == pytest.approx(6.0)
+    assert doc["tensors"]["ratio"] == pytest.approx(s["rois"]["total_ms"] / s["whole"]["total_ms"])
+    assert doc["tensors"]["per_frame"] == {"7": 30.0}
+    page = out["timing.html"].decode()
+    assert "ROIs, in the run" in page and "<script" not in page and out["tensor_times.png"][:4] == b"\x89PNG"
