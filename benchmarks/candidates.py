@@ -51,6 +51,7 @@ from lampflow.camera import read_camera_yaml  # noqa: E402
 from lampflow.catalogue import load_catalogue  # noqa: E402
 from lampflow.evaluation import eligible_lamps, load_ground_truth, match_candidates, polygon_iou, emitter_polygon  # noqa: E402
 from lampflow.stages.candidates import DEFAULT_PARAMS, detect_candidates  # noqa: E402
+from lampflow.transforms import invert, pose_from_tq, poses_from_table  # noqa: E402
 
 
 def survey_dir(work: Path, scene: str, seed: int, frames: int, size: tuple[int, int]) -> Path:
@@ -77,10 +78,30 @@ def _covered(poly: np.ndarray, lamp_area) -> float:
     return float(P.intersection(lamp_area).area / P.area) if P.area > 0 else 1.0
 
 
+def short_side_px(emitter_px) -> float:
+    """Shortest side (px) of a ground-truth emitter polygon: below ~3 px the blob's
+    width is set by blur and bloom, not by the emitter."""
+    p = emitter_polygon(emitter_px)
+    return float(np.min(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)))
+
+
+def lamp_states(d: Path) -> dict:
+    """``lamp_id → state`` (healthy, dim, aged = blackened tube ends, flicker) from the synth's record."""
+    import yaml
+    f = d / "ground_truth" / "synth.yaml"
+    if not f.is_file():
+        return {}
+    lamps = (yaml.safe_load(f.read_text()) or {}).get("lamps", {}) or {}
+    return {k: v.get("state", "") for k, v in lamps.items()}
+
+
 def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
     camera = read_camera_yaml(d / "camera.yaml")
     gt, _ = load_ground_truth(d / "ground_truth")
     model_of = dict(zip(gt.lamps["lamp_id"], gt.lamps["model_id"]))
+    state_of = lamp_states(d)
+    T_W_O = {r.lamp_id: pose_from_tq([r.x, r.y, r.z, r.qx, r.qy, r.qz, r.qw]) for r in gt.lamps.itertuples()}
+    T_W_C = gt.camera_poses[["tx", "ty", "tz", "qx", "qy", "qz", "qw"]].to_numpy(float)
     lamp_rows, blob_rows, times, kept_counts = [], [], [], []
     for fid, frame in enumerate(read_frames(d / "frames.mp4")):
         t0 = time.perf_counter()
@@ -92,7 +113,23 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
         kept_models = cands[cands["kept"]].groupby("blob_id")["model_id"].apply(set).to_dict()
         lamps["model_ok"] = [model_of.get(l) in kept_models.get(b, set())
                              for l, b in zip(lamps["lamp_id"], lamps["blob_id"])]
+        # pose quality: smallest relative translation error of the kept hypotheses of the
+        # lamp's own model (NaN when none), against the exact T_C_O = T_C_W · T_W_O
+        T_C_W = invert(pose_from_tq(T_W_C[fid]))
+        terr = []
+        for l, b in zip(lamps["lamp_id"], lamps["blob_id"]):
+            h = cands[cands["kept"] & (cands["blob_id"] == b) & (cands["model_id"] == model_of.get(l))]
+            if b < 0 or not len(h):
+                terr.append(np.nan)
+                continue
+            t_true = (T_C_W @ T_W_O[l])[:3, 3]
+            terr.append(float(np.min(np.linalg.norm(poses_from_table(h)[:, :3, 3] - t_true, axis=1))
+                              / np.linalg.norm(t_true)))
+        lamps["t_err_rel"] = terr
         lamps["frame_id"] = fid
+        lamps["state"] = [state_of.get(l, "") for l in lamps["lamp_id"]]
+        short = dict(zip(vis["lamp_id"], [short_side_px(e) for e in vis["emitter_px"]]))
+        lamps["short_px"] = [short.get(l, np.nan) for l in lamps["lamp_id"]]
         why = []
         for l, b in zip(lamps["lamp_id"], lamps["blob_id"]):
             h = cands[(cands["blob_id"] == b) & (cands["model_id"] == model_of.get(l))]
@@ -100,8 +137,9 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
                 best = h.loc[h["reproj_px"].idxmin()]
                 why.append(f"{best['reason']} tilt={best['tilt_deg']:.1f} roll={best['roll_deg']:.1f} "
                            f"rp={best['reproj_px']:.2f} d={best['distance_m']:.1f}")
-            else:
-                why.append("")
+            else:   # no hypothesis of its model: the blob-only reason (border, no_peak, area, hull)
+                g = cands[cands["blob_id"] == b]
+                why.append(str(g["reason"].iloc[0]) if b >= 0 and len(g) else "")
         lamps["why"] = why
         gt_polys = [emitter_polygon(s) for s in vis["emitter_px"]]
         polys = {b: emitter_polygon(g["corners_px"].iloc[0]) for b, g in cands.groupby("blob_id")}
@@ -112,6 +150,9 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
         blob_rows.append(blobs)
     lamps = pd.concat(lamp_rows, ignore_index=True)
     blobs = pd.concat(blob_rows, ignore_index=True)
+    # frames without lamps or blobs give empty (object-typed) pieces: restore the dtypes
+    lamps = lamps.astype({"kept": bool, "model_ok": bool, "t_err_rel": float})
+    blobs = blobs.astype({"kept": bool, "any_overlap": bool})
     elig = lamps[eligible_lamps(lamps)]
     distractors = blobs[~blobs["any_overlap"].astype(bool)]
     unocc = lamps[(lamps["visible_fraction"] >= 0.99) & (lamps["blob_id"] >= 0)]
@@ -128,8 +169,9 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
         "n_unocc_elig": len(unocc_elig),
         "ms_per_frame": 1000 * float(np.mean(times)), "ms_p95": 1000 * float(np.percentile(times, 95)),
         "kept_per_frame": float(np.mean(kept_counts)), "kept_max": int(np.max(kept_counts)),
-        "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "distance_m", "elevation_deg",
-                                         "visible_fraction", "blob_id", "iou", "why"]],
+        "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "state", "distance_m", "elevation_deg",
+                                         "visible_fraction", "short_px", "blob_id", "iou", "why"]],
+        "_lamps": lamps, "_elig": elig, "_unocc": unocc, "_times": times, "_kept": kept_counts,
     }
 
 
@@ -147,15 +189,19 @@ def main(argv=None) -> int:
     params = dict(DEFAULT_PARAMS)
     for kv in args.param:
         k, v = kv.split("=", 1)
-        params[k] = type(DEFAULT_PARAMS[k])(float(v)) if k in DEFAULT_PARAMS else float(v)
+        if isinstance(DEFAULT_PARAMS.get(k), str):
+            params[k] = v
+        else:
+            params[k] = type(DEFAULT_PARAMS[k])(float(v)) if k in DEFAULT_PARAMS else float(v)
     catalogue, _ = load_catalogue(ROOT / "catalogue" / "lamps.yaml")
-    rows = []
+    rows, pooled = [], []
     for size in [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]:
         for scene in args.scenes.split(","):
             for seed in [int(s) for s in args.seeds.split(",")]:
                 d = survey_dir(args.work, scene, seed, args.frames, size)
                 r = evaluate_survey(d, catalogue, params)
                 missed = r.pop("_missed")
+                pooled.append({k: r.pop(k) for k in ("_lamps", "_elig", "_unocc", "_times", "_kept")})
                 if args.show_missed and len(missed):
                     print(f"missed in {d.name}:\n{missed.to_string(index=False)}")
                 rows.append(r)
@@ -170,6 +216,28 @@ def main(argv=None) -> int:
               f"of {df.distractors.sum()}; corner error median (per survey) all unoccluded "
               f"{df.corner_err_med_px.median():.2f} px, eligible unoccluded {df.corner_err_med_elig_px.median():.2f} px; "
               f"ms/frame {df.ms_per_frame.mean():.1f}; kept hypotheses/frame {df.kept_per_frame.mean():.2f}")
+    # pooled over every survey (lamp-frames, not per-survey medians)
+    elig = pd.concat([p["_elig"] for p in pooled], ignore_index=True)
+    unocc = pd.concat([p["_unocc"] for p in pooled], ignore_index=True)
+    unocc_e = unocc[eligible_lamps(unocc)]
+    print(f"pooled: recall_any {elig['kept'].mean():.4f} ({int(elig['kept'].sum())}/{len(elig)}), "
+          f"recall_model {elig['model_ok'].mean():.4f}; recall_any of eligible lamps with emitter short side "
+          f">= 3 px {elig[elig.short_px >= 3]['kept'].mean():.4f} ({int(elig[elig.short_px >= 3]['kept'].sum())}/"
+          f"{int((elig.short_px >= 3).sum())})")
+    ok = elig["t_err_rel"] < 0.1
+    print(f"pooled: eligible lamp-frames with a kept own-model hypothesis within 10 % of the true distance "
+          f"{ok.mean():.4f} ({int(ok.sum())}/{len(elig)}); median relative translation error of the best kept "
+          f"own-model hypothesis {elig['t_err_rel'].median():.3f}")
+    for name, u in (("unoccluded", unocc), ("unoccluded eligible", unocc_e)):
+        by = u.groupby("state")["corner_error_px"].agg(["median", "size"]).round(3).to_dict("index")
+        print(f"pooled corner error median, {name}: all {u['corner_error_px'].median():.3f} px (n={len(u)}); "
+              f"by lamp state {by}")
+    for size in sorted({r["survey"].rsplit("_", 1)[1] for r in rows}):
+        t = np.concatenate([p["_times"] for p, r in zip(pooled, rows) if r["survey"].endswith(size)])
+        k = np.concatenate([p["_kept"] for p, r in zip(pooled, rows) if r["survey"].endswith(size)])
+        print(f"{size}: {1000 * t.mean():.1f} ms/frame (median {1000 * np.median(t):.1f}, p95 "
+              f"{1000 * np.percentile(t, 95):.1f}) over {len(t)} frames; kept hypotheses/frame mean "
+              f"{k.mean():.2f}, median {np.median(k):.0f}, max {k.max()}")
     return 0
 
 

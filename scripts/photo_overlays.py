@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python scripts/photo_overlays.py OUT_DIR [--photos ../shared/photos]
-        [--models model_1] [--scale 0.5]
+        [--models model_1] [--scale 0.5] [--emitter L,W] [--param name=value ...]
 
 Photos are turned upright by their EXIF orientation (``PIL.ImageOps.exif_transpose``;
 most are Orientation 6 = rotate 90° clockwise). Intrinsics are the approximate ones
@@ -104,7 +104,16 @@ def main(argv=None) -> int:
     ap.add_argument("--emitter", default=None, metavar="L,W",
                     help="instead of catalogue models, one ad-hoc rectangular emitter L×W m "
                          "(e.g. 1.5,0.12 for the photos' long luminaires; measurement aid only)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a candidates-stage parameter (e.g. roll_max_deg=180)")
     args = ap.parse_args(argv)
+    params = dict(DEFAULT_PARAMS)
+    for kv in args.param:
+        k, v = kv.split("=", 1)
+        if k not in DEFAULT_PARAMS:
+            raise SystemExit(f"unknown candidates parameter {k!r}")
+        d = DEFAULT_PARAMS[k]
+        params[k] = v if isinstance(d, str) else (bool(float(v)) if isinstance(d, bool) else type(d)(float(v)))
 
     catalogue, _ = load_catalogue(args.catalogue)
     if args.emitter:
@@ -122,7 +131,7 @@ def main(argv=None) -> int:
     for path in sorted(args.photos.glob("*.jpg")):
         gray = load_upright(path)
         cam = photo_camera(gray.shape[1], gray.shape[0])
-        cands = detect_candidates(gray, cam, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+        cands = detect_candidates(gray, cam, catalogue, params)["candidates"]
         cv2.imwrite(str(args.out_dir / f"{path.stem}_candidates.png"),
                     draw_overlay(gray, cands, catalogue, cam, args.scale))
         for blob_id, g in cands.groupby("blob_id"):

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
+from shapely.geometry import Polygon
 
 from lampflow.camera import Camera
 from lampflow.catalogue import load_catalogue
@@ -274,9 +275,11 @@ def test_border_truncation():
     assert not truncated_by_border(inside, 640, 480, 1.5)
     # a linear lamp leaving the image at its short end keeps its long axis: kept
     assert not truncated_by_border(cut, 640, 480, 1.5)
-    # the same blob cut along its length: truncated
-    assert truncated_by_border(np.array([[550, 100], [639.5, 100], [639.5, 130], [550, 130]]), 640, 480, 1.5)
-    assert truncated_by_border(np.array([[-0.5, 10], [-0.5, 30], [40, 30], [40, 10]]), 640, 480, 1.5)
+    # a blob cut along its length (its long side on the border): truncated
+    assert truncated_by_border(np.array([[610, 100], [639.5, 100], [639.5, 200], [610, 200]]), 640, 480, 1.5)
+    assert truncated_by_border(np.array([[-0.5, 10], [-0.5, 60], [30, 60], [30, 10]]), 640, 480, 1.5)
+    # ... but not when the side on the border is its short side
+    assert not truncated_by_border(np.array([[-0.5, 10], [-0.5, 30], [40, 30], [40, 10]]), 640, 480, 1.5)
     assert not truncated_by_border(corner_touch, 640, 480, 1.5)
     assert truncated_by_border(np.array([[10, 479.5], [10, 400], [50, 400], [50, 479.5]]), 640, 480, 1.5)
 
@@ -303,3 +306,82 @@ def test_thresholds_with_saturation_spread_below_255():
     F_hat[240:246] = np.linspace(0.02, 0.9, 6)
     t_lower, t_upper = histogram_thresholds(F_hat, 1.0, 0.015, 11)
     assert t_lower == 121 and 238 <= t_upper <= 241
+
+
+# ------------------------------------------------------------------ saturated cores (T_P)
+def test_peak_threshold_is_the_foot_of_the_rise_into_the_saturation_peak():
+    from lampflow.stages.candidates import peak_threshold
+    F_hat = np.full(256, 0.01)
+    F_hat[60:121] = 4.0                                  # background
+    F_hat[180:190] = np.linspace(0.01, 0.2, 10)          # a bump of region (ii): lit housing side
+    F_hat[190:200] = np.linspace(0.2, 0.01, 10)
+    F_hat[240:246] = np.linspace(0.02, 0.9, 6)           # rise into the saturation peak
+    F_hat[246:256] = 0.95
+    F_hat[250] += 0.05                                   # noise inside the peak that itself exceeds B_l
+    t_lower, t_upper = histogram_thresholds(F_hat, 1.0, 0.015, 11)
+    assert t_lower == 121 and 178 <= t_upper <= 181      # the paper's T_U: the first rise
+    t_peak = peak_threshold(F_hat, t_lower, 0.015)
+    assert 238 <= t_peak <= 241                          # the foot of the rise into the peak
+    flat = np.full(256, 0.01)
+    flat[60:121] = 4.0
+    assert peak_threshold(flat, 121, 0.015) == 121       # nothing rises: T_P = T_L
+
+
+def test_unsaturated_neighbour_is_not_merged_into_the_lamp(catalogue):
+    model = catalogue["model_1"]
+    T_C_O, uv = project_lamp(model, camera_pose(40), lamp_pose(-0.5, 3.5, 2.5, 25))
+    img = render([uv])
+    # a lit, unsaturated housing side (grey 200) running 4 px beside the emitter's long side
+    d = uv[1] - uv[0]
+    nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+    side = np.array([uv[0] + 4 * nrm, uv[1] + 4 * nrm, uv[1] + 12 * nrm, uv[0] + 12 * nrm])
+    if Polygon(side).intersects(Polygon(uv)):
+        side = np.array([uv[0] - 4 * nrm, uv[1] - 4 * nrm, uv[1] - 12 * nrm, uv[0] - 12 * nrm])
+    cv2.fillPoly(img, [np.round(side * 16).astype(np.int32)], 200, cv2.LINE_AA, shift=4)
+    df = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    assert df["t_upper"].iloc[0] < 200                   # the paper's T_U keeps the grey side
+    m1 = df[df["model_id"] == "model_1"]
+    best = m1.loc[m1["reproj_px"].idxmin()]
+    assert best["kept"]
+    assert corner_error_px(np.asarray(json.loads(best["corners_px"])), uv) < 1.5
+    side_rows = df[df["reason"] == "no_peak"]
+    assert len(side_rows) == 1 and side_rows["model_id"].iloc[0] == ""
+    # without the saturated-core test the side is merged into the lamp's blob and the fit is wrong
+    merged = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "require_peak": False})["candidates"]
+    assert merged["blob_id"].nunique() == 1
+    m1 = merged[merged["model_id"] == "model_1"]
+    assert corner_error_px(np.asarray(json.loads(m1.loc[m1["reproj_px"].idxmin(), "corners_px"])), uv) > 2.0
+
+
+def test_frame_without_a_saturated_source_gives_no_hypothesis(catalogue):
+    model = catalogue["model_1"]
+    _, uv = project_lamp(model, camera_pose(40), lamp_pose(-0.5, 3.5, 2.5, 25))
+    img = render([])
+    cv2.fillPoly(img, [np.round(uv * 16).astype(np.int32)], 180, cv2.LINE_AA, shift=4)  # a dull bright patch
+    df = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    assert len(df) and not df["kept"].any() and set(df["reason"]) == {"no_peak"}
+    # the paper's thresholds alone would make a lamp of it
+    df = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "peak_min_level": 0})["candidates"]
+    assert df[df["model_id"] == "model_1"]["kept"].any()
+
+
+def test_relative_reprojection_tolerance(catalogue):
+    # a near lamp with one end corner hidden (15 px along its long side): a fixed 3 px
+    # tolerance rejects the pose of the slanted polygon; 2 % of its longest side keeps it
+    model = catalogue["model_1"]
+    T_C_O, uv = project_lamp(model, camera_pose(50), lamp_pose(0.2, 1.6, 1.9, 10))
+    longest = max(np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1))
+    assert longest > 200
+    cut = uv.copy()
+    i = int(np.argmin(uv[:, 1]))
+    o = max([(i + 1) % 4, (i - 1) % 4], key=lambda x: np.linalg.norm(uv[x] - uv[i]))
+    cut[i] = uv[i] + 15.0 * (uv[o] - uv[i]) / np.linalg.norm(uv[o] - uv[i])
+    img = render([cut])
+    strict = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "max_reproj_rel": 0.0})["candidates"]
+    loose = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "max_reproj_rel": 0.02})["candidates"]
+    s1, l1 = strict[strict["model_id"] == "model_1"], loose[loose["model_id"] == "model_1"]
+    assert not s1["kept"].any() and s1["reason"].str.contains("reproj").any()
+    assert l1["kept"].sum() == 1
+    best = l1[l1["kept"]].iloc[0]
+    assert 3.0 < best["reproj_px"] < 0.02 * longest
+    assert np.linalg.norm(pose_from_row(best)[:3, 3] - T_C_O[:3, 3]) < 0.1 * np.linalg.norm(T_C_O[:3, 3])
