@@ -19,8 +19,11 @@ penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
                    (u, v) is tensor index ``[:, v - y0, u - x0]``. Every function below that
                    takes coordinates takes FRAME pixels and subtracts ``origin`` itself.
     ``segments``   (S, 4) float32 — LSD segments (x0, y0, x1, y1), frame pixels.
-    ``timings_ms`` dict edge, dist, rec, integ, smth, total (the paper's Table 3 columns).
+    ``timings_ms`` dict edge, dist, rec, integ, smth, total (the paper's Table 3 columns), wall ms;
+    ``cpu_ms`` the same in CPU time of the computing thread (robust to other load).
     ``nbytes``     dict dt3, idt3, smooth (Table 4).
+``segment_tensors(segs_px, box, ...)``: the same tensors of given segments (no LSD) — the
+    selection's image → template term looks the frame's segments up in its template's.
 ``segment_costs(tensors, segs_px)``: (M, 4) frame-pixel segments → (M,) summed DT3 along
     each segment (px·px) and (M,) segment lengths (px); FDCM cost of a template =
     Σ costs / (Σ lengths · truncate_px) ∈ [0, 1] (:func:`template_cost`).
@@ -69,7 +72,7 @@ __all__ = [
     "normal_to_direction", "draw_orientation_images", "distance_transforms",
     "edge_windows", "windowed_distance_transforms",
     "orientation_recursion", "integral_images", "smooth_orientation",
-    "minor_offsets", "segment_costs", "template_cost", "sample_tensor",
+    "minor_offsets", "segment_costs", "template_cost", "sample_tensor", "segment_tensors",
 ]
 
 
@@ -188,9 +191,12 @@ def edge_windows(segs: np.ndarray, shape: tuple[int, int], n_bins: int, truncate
     lo = np.floor(np.minimum(segs[:, :2], segs[:, 2:])).astype(np.int64) - r
     hi = np.ceil(np.maximum(segs[:, :2], segs[:, 2:])).astype(np.int64) + r + 1
     boxes = np.concatenate([np.maximum(lo, 0), np.minimum(hi, [w, h])], axis=1)
+    # segments farther than the truncation from the image (possible for projected
+    # templates, not for LSD's) affect no pixel
+    reach = (boxes[:, 0] < boxes[:, 2]) & (boxes[:, 1] < boxes[:, 3])
     shift = 4  # sub-pixel endpoints (cv2.line fixed point, 1/16 px)
-    for b in np.unique(bins):
-        idx = np.nonzero(bins == b)[0]
+    for b in np.unique(bins[reach]):
+        idx = np.nonzero((bins == b) & reach)[0]
         groups = [([int(k)], boxes[k].copy()) for k in idx]
         merged = True
         while merged:  # few segments per bin: quadratic merging is cheap
@@ -374,13 +380,20 @@ def _sample_kernel(t, u, v, c, truncate, out):
 
 
 # --------------------------------------------------------------------------- tensor steps
-def orientation_recursion(dt: np.ndarray, penalty_px_per_bin: float) -> np.ndarray:
-    """DT3(x, i) = min_j [DT_j(x) + d·circ|i − j|] (Liu's FDCM), in place on a float32 copy.
+def orientation_recursion(dt: np.ndarray, penalty_px_per_bin: float, inplace: bool = False) -> np.ndarray:
+    """DT3(x, i) = min_j [DT_j(x) + d·circ|i − j|] (Liu's FDCM), on a float32 copy of ``dt``.
 
     Circular forward and backward passes of 1.5 cycles each (exact for the
     circular L1 penalty). ``penalty_px_per_bin`` = d, px per bin. Returns (N, h, w) float32.
+    ``inplace``: overwrite ``dt`` (must be C-contiguous float32) instead of copying it
+    (the copy of a whole-frame tensor, 110 MB, costs as much as the recursion itself).
     """
-    out = np.array(dt, np.float32, copy=True, order="C")
+    if inplace:
+        if dt.dtype != np.float32 or not dt.flags.c_contiguous:
+            raise ValueError("inplace recursion needs a C-contiguous float32 array")
+        out = dt
+    else:
+        out = np.array(dt, np.float32, copy=True, order="C")
     _recursion_kernel(out, np.float32(penalty_px_per_bin))
     return out
 
@@ -418,6 +431,8 @@ class DistanceTensors:
     penalty_px_per_bin: float
     segments: np.ndarray
     timings_ms: dict = field(default_factory=dict)
+    #: the same steps in CPU time of the computing thread, ms (= wall time on an idle machine)
+    cpu_ms: dict = field(default_factory=dict)
 
     @property
     def n_bins(self) -> int:
@@ -459,28 +474,66 @@ def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = Non
     x1, y1 = min(int(box[2]), W), min(int(box[3]), H)
     if x1 <= x0 or y1 <= y0:
         raise ValueError(f"empty box {box} for a {W}×{H} image")
-    t = [time.perf_counter()]
+    t, c = [time.perf_counter()], [time.thread_time()]
+
+    def tick():
+        t.append(time.perf_counter())
+        c.append(time.thread_time())
+
     crop = np.ascontiguousarray(image[y0:y1, x0:x1])
     segs = detect_segments(crop, min_segment_px)
     windows = edge_windows(segs, crop.shape, n_bins, truncate_px)
-    t.append(time.perf_counter())
+    tick()
     dt = windowed_distance_transforms(windows, crop.shape, n_bins, truncate_px, dt_mask)
-    t.append(time.perf_counter())
-    _recursion_kernel(dt, np.float32(penalty_px_per_bin))  # dt is ours: in place
-    dt3 = dt
-    t.append(time.perf_counter())
+    tick()
+    dt3 = orientation_recursion(dt, penalty_px_per_bin, inplace=True)  # dt is ours
+    tick()
     idt3 = integral_images(dt3)
-    t.append(time.perf_counter())
+    tick()
     dt3s = smooth_orientation(dt3) if smooth else None
-    t.append(time.perf_counter())
+    tick()
     names = ("edge", "dist", "rec", "integ", "smth")
     timings = {k: 1e3 * (b - a) for k, a, b in zip(names, t[:-1], t[1:])}
     timings["total"] = 1e3 * (t[-1] - t[0])
+    cpu = {k: 1e3 * (b - a) for k, a, b in zip(names, c[:-1], c[1:])}
+    cpu["total"] = 1e3 * (c[-1] - c[0])
     segs_frame = segs + np.array([x0, y0, x0, y0], np.float32)
     return DistanceTensors(dt3=dt3, idt3=idt3, dt3_smooth=dt3s, origin=(x0, y0),
                            truncate_px=float(truncate_px),
                            penalty_px_per_bin=float(penalty_px_per_bin),
-                           segments=segs_frame, timings_ms=timings)
+                           segments=segs_frame, timings_ms=timings, cpu_ms=cpu)
+
+
+def segment_tensors(segs_px: np.ndarray, box: tuple[int, int, int, int], *, n_bins: int = 60,
+                    truncate_px: float = 30.0, penalty_px_per_bin: float = 0.5,
+                    dt_mask="precise") -> DistanceTensors:
+    """DT3_V / IDT3_V of given segments (frame px) over ``box`` — :func:`build_tensors` without LSD.
+
+    Used for the image → template direction of the selection (the template's edges
+    are the "image", the frame's LSD segments are looked up in it). Segments partly
+    or wholly outside ``box`` are drawn clipped; values within ``truncate_px`` of the
+    box border may miss edges outside it, farther inside they are exact.
+    No smoothing; ``timings_ms`` as in :func:`build_tensors`.
+    """
+    x0, y0, x1, y1 = (int(v) for v in box)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty box {box}")
+    shape = (y1 - y0, x1 - x0)
+    segs = np.asarray(segs_px, np.float32).reshape(-1, 4) - np.float32([x0, y0, x0, y0])
+    t = [time.perf_counter()]
+    windows = edge_windows(segs, shape, n_bins, truncate_px)
+    t.append(time.perf_counter())
+    dt = windowed_distance_transforms(windows, shape, n_bins, truncate_px, dt_mask)
+    t.append(time.perf_counter())
+    dt3 = orientation_recursion(dt, penalty_px_per_bin, inplace=True)
+    t.append(time.perf_counter())
+    idt3 = integral_images(dt3)
+    t.append(time.perf_counter())
+    timings = {k: 1e3 * (b - a) for k, a, b in zip(("edge", "dist", "rec", "integ"), t[:-1], t[1:])}
+    timings.update(smth=0.0, total=1e3 * (t[-1] - t[0]))
+    return DistanceTensors(dt3=dt3, idt3=idt3, dt3_smooth=None, origin=(x0, y0),
+                           truncate_px=float(truncate_px), penalty_px_per_bin=float(penalty_px_per_bin),
+                           segments=segs + np.float32([x0, y0, x0, y0]), timings_ms=timings)
 
 
 # --------------------------------------------------------------------------- lookups

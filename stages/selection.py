@@ -22,9 +22,25 @@ Cost of a template = Σ over its projected segments of the IDT3 segment cost (tw
 lookups each: O(segments), :func:`lampflow.chamfer.segment_costs`) / (template
 length · ``truncate_px``) ∈ [0, 1]; portions outside the ROI cost the maximum. All
 shifts of a template are evaluated in one vectorized call (Liu's early termination is
-unnecessary at these sizes and not used). The best (lowest-cost) hypothesis per
-model is kept; the model with the lowest cost is the blob's choice (paper: "keep
-the one with the lowest distance").
+unnecessary at these sizes and not used). This is ``fdcm_cost``.
+
+Two-way cost (``backward_weight`` w > 0): FDCM's cost goes from the template to the
+image only, so a template whose edges are (nearly) a subset of another model's image
+scores as well as the right one — on the demo survey model_1's template matched
+model_4 lamps better than model_4's own, also at the ground-truth pose (0.23 vs 0.27,
+0.16 vs 0.23 …): model_4's louvres, tall frame and rods show no contrast in the
+frames. At each hypothesis' best FDCM pose the image → template cost is computed
+too (:func:`backward_cost`: the ROI's LSD segments near the projected template,
+looked up in the template's own DT3_V/IDT3_V), and ``cost = (1 − w)·fdcm_cost +
+w·backward_cost``. Measured on the 150 demo frames (cached candidates; blobs on a
+true lamp whose model had a kept hypothesis, n = 271): chosen = true model 82 % with
+w = 0 (the paper's FDCM), 86 % with w = 0.5, 84 % with w = 0.75; model_1/model_4
+contests 50 → 58 of 92 (w = 0.5). Re-ranking more than the best trial pose
+(``backward_candidates``) and leaving out template edges inside the saturated
+emitter (``emitter_interior_px``) measured worse and are off by default.
+
+The best (lowest-cost) hypothesis per model is kept; the model with the lowest
+cost is the blob's choice (paper: "keep the one with the lowest distance").
 
 Output ``selection`` (parquet), one row per (blob, model) with a kept hypothesis:
 
@@ -35,7 +51,10 @@ hyp_id         int    the model's best hypothesis (candidates.hyp_id)
 view_id        int    template view whose visible edges gave the best cost
 pose_source    str    "pnp" or "view" (see above) — extra column
 depth_scale    float  factor applied to the PnP translation (see above) — extra column
-cost           float  FDCM cost ∈ [0, 1] (NaN when every hypothesis was dropped)
+cost           float  selection cost ∈ [0, 1]: the two-way cost above (= fdcm_cost when
+                      backward_weight = 0); NaN when every hypothesis was dropped
+fdcm_cost      float  FDCM template → image cost ∈ [0, 1] at the pose — extra column
+backward_cost  float  image → template cost ∈ [0, 1] at the pose (NaN when w = 0) — extra column
 du_px, dv_px   float  best image translation of the projected template, px
 tx … qw        float  coarse ``T_C_O``: the evaluated pose moved laterally so that its
                       projection shifts by (du, dv) (t += (du·tz/fx, dv·tz/fy, 0))
@@ -53,6 +72,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import shapely
 from scipy.spatial.transform import Rotation
 
 from lampflow import chamfer
@@ -68,10 +88,14 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "search_step_px": 2,
     "depth_search_frac": 0.1,
     "depth_search_steps": 2,
+    "emitter_interior_px": -1.0,
+    "backward_weight": 0.5,
+    "backward_region_px": 3.0,
+    "backward_candidates": 1,
 }
 
 COLUMNS = (["blob_id", "model_id", "hyp_id", "view_id", "pose_source", "depth_scale", "cost",
-            "du_px", "dv_px"]
+            "fdcm_cost", "backward_cost", "du_px", "dv_px"]
            + list(POSE_COLUMNS) + ["n_evaluated", "rank", "chosen", "reason"])
 
 
@@ -123,6 +147,63 @@ def shifted_pose(T_C_O: np.ndarray, du: float, dv: float, camera) -> np.ndarray:
     return T
 
 
+def emitter_interior(camera, T_C_O: np.ndarray, emitter_O: np.ndarray, segs_px: np.ndarray,
+                     margin_px: float) -> np.ndarray:
+    """(S,) bool: projected template segments lying inside the projected emitter, ``margin_px`` from its border.
+
+    The candidate blob is the saturated emitter: no image edge can be found inside it,
+    so template edges seen through or on it (louvres, lamp tubes, the reflector's
+    folds) are unobservable. A segment counts as inside when its midpoint is at
+    least ``margin_px`` inside every side of the (convex) projected emitter polygon
+    and its end points are at most ``margin_px`` outside (louvre blades span the
+    whole opening); the emitter's own outline stays (its midpoints lie on the border).
+    """
+    poly = camera.project(T_C_O, np.asarray(emitter_O, float).reshape(-1, 3))
+    if len(poly) < 3 or len(segs_px) == 0 or not np.isfinite(poly).all():
+        return np.zeros(len(segs_px), bool)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    e = b - a
+    area2 = float(np.sum(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]))  # > 0: counter-clockwise (x right, y down)
+    n = np.c_[-e[:, 1], e[:, 0]] * (1.0 if area2 > 0 else -1.0)   # inward normals
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    pts = np.stack([segs_px[:, :2], segs_px[:, 2:], 0.5 * (segs_px[:, :2] + segs_px[:, 2:])], axis=1)  # (S,3,2)
+    d = np.einsum("spk,ek->spe", pts, n) - np.sum(a * n, axis=1)   # signed distance inside each side
+    return (d[:, 2] >= margin_px).all(axis=1) & (d[:, :2] >= -margin_px).all(axis=(1, 2))
+
+
+def backward_cost(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, region_px: float,
+                  dt_mask="precise") -> float:
+    """Image → template directional chamfer cost ∈ [0, 1] of a projected template (S, 4) px.
+
+    The ROI's LSD segments whose midpoint lies within ``region_px`` of the convex hull
+    of the projected template are looked up in the template's own DT3_V / IDT3_V
+    (:func:`lampflow.chamfer.segment_tensors`, same bins, truncation and penalty as
+    the ROI's): Σ costs / (Σ lengths · truncate_px). It charges image edges the
+    template does not explain — FDCM's template → image cost alone cannot tell a
+    template from a sub-template (model_1's edges are nearly a subset of model_4's
+    image, so model_1 scores at least as well on a model_4 lamp). 0 when no image
+    segment lies in the region.
+    """
+    img = np.asarray(tensors.segments, np.float64).reshape(-1, 4)
+    segs_px = np.asarray(segs_px, np.float64).reshape(-1, 4)
+    if len(img) == 0 or len(segs_px) == 0:
+        return 0.0
+    hull = shapely.MultiPoint(segs_px.reshape(-1, 2)).convex_hull.buffer(float(region_px))
+    mid = 0.5 * (img[:, :2] + img[:, 2:])
+    near = shapely.contains_xy(hull, mid[:, 0], mid[:, 1])
+    if not near.any():
+        return 0.0
+    img = img[near]
+    r = int(np.ceil(tensors.truncate_px)) + 2  # DT exact on the image segments: box grown by the reach
+    lo = np.floor(np.minimum(img[:, :2], img[:, 2:]).min(axis=0)).astype(int) - r
+    hi = np.ceil(np.maximum(img[:, :2], img[:, 2:]).max(axis=0)).astype(int) + r + 1
+    T = chamfer.segment_tensors(segs_px, (lo[0], lo[1], hi[0], hi[1]), n_bins=tensors.n_bins,
+                                truncate_px=tensors.truncate_px,
+                                penalty_px_per_bin=tensors.penalty_px_per_bin, dt_mask=dt_mask)
+    costs, lengths = chamfer.segment_costs(T, img)
+    return chamfer.template_cost(costs, lengths, tensors.truncate_px)
+
+
 def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """FDCM cost ∈ [0, 1] of a projected template (S, 4) px at each image shift (K, 2) px."""
     K, S = len(shifts), len(segs_px)
@@ -139,12 +220,15 @@ def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts
 
 def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors: chamfer.DistanceTensors,
                         view_neighbours: int, shifts: np.ndarray,
-                        depth_scales=(1.0,)) -> dict[str, Any] | None:
+                        depth_scales=(1.0,), emitter_interior_px: float = -1.0) -> dict[str, Any] | None:
     """Best (cost, view, pose source, depth scale, shift, pose) of one hypothesis.
 
     Searched: ``depth_scales`` (factors on the PnP translation) × the ``view_neighbours``
     nearest views × (PnP rotation | rotation turned onto the view) × image ``shifts``.
+    ``emitter_interior_px`` ≥ 0: template segments inside the projected emitter by
+    this margin are not scored (:func:`emitter_interior`); < 0: every segment is.
     """
+    emitter = np.asarray(db_model["emitter_corners"], float) if emitter_interior_px >= 0 else None
     views, _ = nearest_views(db_model, T_C_O, k=max(int(view_neighbours), 1))
     dirs = np.asarray(db_model["view_dir_O"], float)
     trials = []
@@ -154,21 +238,24 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
         for v in views:
             trials.append(("pnp", int(v), float(f), Tf))
             trials.append(("view", int(v), float(f), turn_to_view(Tf, dirs[v])))
-    best, n_eval = None, 0
+    found, n_eval = [], 0
     for source, v, f, T in trials:
         segs = project_template(camera, T, view_slice(db_model, v, "segments"))
         segs = segs[np.isfinite(segs).all(axis=1)]
+        if emitter is not None:
+            segs = segs[~emitter_interior(camera, T, emitter, segs, emitter_interior_px)]
         c = template_costs(tensors, segs, shifts)
         n_eval += len(shifts)
         if not np.isfinite(c).any():
             continue
         k = int(np.nanargmin(c))
-        if best is None or c[k] < best["cost"]:
-            best = {"cost": float(c[k]), "view_id": v, "pose_source": source, "depth_scale": f,
-                    "du_px": float(shifts[k, 0]), "dv_px": float(shifts[k, 1]),
-                    "T": shifted_pose(T, shifts[k, 0], shifts[k, 1], camera)}
-    if best is not None:
-        best["n_evaluated"] = n_eval
+        found.append({"cost": float(c[k]), "view_id": v, "pose_source": source, "depth_scale": f,
+                      "du_px": float(shifts[k, 0]), "dv_px": float(shifts[k, 1]),
+                      "T": shifted_pose(T, shifts[k, 0], shifts[k, 1], camera)})
+    if not found:
+        return None
+    found.sort(key=lambda r: r["cost"])  # stable: ties keep the trial order
+    best = dict(found[0], n_evaluated=n_eval, alternatives=found)
     return best
 
 
@@ -183,7 +270,10 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
     templates : the template DB (``templates.db``).
     rois, tensors : this frame's outputs of the ``tensors`` stage.
     params : ``view_neighbours`` (views), ``search_radius_px`` (px), ``search_step_px`` (px),
-        ``depth_search_frac`` (fraction of the PnP distance), ``depth_search_steps``.
+        ``depth_search_frac`` (fraction of the PnP distance), ``depth_search_steps``,
+        ``backward_weight`` (w ∈ [0, 1], 0 = FDCM only), ``backward_region_px`` (px around the
+        template's hull whose image segments count), ``backward_candidates`` (best trial
+        poses re-ranked by the two-way cost), ``emitter_interior_px`` (px; < 0 = off).
 
     Returns
     -------
@@ -197,6 +287,7 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
     for r in rois.itertuples(index=False):
         for h in json.loads(r.hyp_ids):
             hyp_roi[int(h)] = int(r.roi_id)
+    w_back, emitter_px = float(p["backward_weight"]), float(p["emitter_interior_px"])
     cache: dict[int, chamfer.DistanceTensors] = {}
     best: dict[tuple[int, str], dict] = {}
     for row in kept_hypotheses(candidates).itertuples(index=False):
@@ -210,11 +301,28 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         if rid not in cache:
             cache[rid] = roi_tensors(tensors, rid)
         res = evaluate_hypothesis(camera, pose_from_row(row._asdict()), templates.subtree(f"models/{row.model_id}"),
-                                  cache[rid], int(p["view_neighbours"]), shifts, depth_scales)
+                                  cache[rid], int(p["view_neighbours"]), shifts, depth_scales,
+                                  float(p["emitter_interior_px"]))
         if res is None:
             if not np.isfinite(entry["cost"]):
                 entry["reason"] = "empty_template"
             continue
+        alternatives = res.pop("alternatives")
+        res["fdcm_cost"] = res["cost"]
+        res["backward_cost"] = np.nan
+        if w_back > 0:  # re-rank the best poses of the best trials by the two-way cost
+            db_model = templates.subtree(f"models/{row.model_id}")
+            scored = []
+            for alt in alternatives[:max(int(p["backward_candidates"]), 1)]:
+                segs = project_template(camera, alt["T"], view_slice(db_model, alt["view_id"], "segments"))
+                segs = segs[np.isfinite(segs).all(axis=1)]
+                if emitter_px >= 0:
+                    segs = segs[~emitter_interior(camera, alt["T"], db_model["emitter_corners"], segs, emitter_px)]
+                back = backward_cost(cache[rid], segs, float(p["backward_region_px"]),
+                                     tensors.attrs.get("", {}).get("dt_mask", "precise"))
+                scored.append(dict(alt, fdcm_cost=alt["cost"], backward_cost=back,
+                                   cost=(1.0 - w_back) * alt["cost"] + w_back * back))
+            res.update(min(scored, key=lambda r: r["cost"]))
         n_prev = entry["n_evaluated"]
         if not np.isfinite(entry["cost"]) or res["cost"] < entry["cost"]:
             entry.clear()
@@ -226,7 +334,9 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         rows.append({"blob_id": blob, "model_id": model, "hyp_id": e["hyp_id"],
                      "view_id": e.get("view_id", -1), "pose_source": e.get("pose_source", ""),
                      "depth_scale": e.get("depth_scale", np.nan),
-                     "cost": e["cost"], "du_px": e.get("du_px", np.nan), "dv_px": e.get("dv_px", np.nan),
+                     "cost": e["cost"], "fdcm_cost": e.get("fdcm_cost", np.nan),
+                     "backward_cost": e.get("backward_cost", np.nan),
+                     "du_px": e.get("du_px", np.nan), "dv_px": e.get("dv_px", np.nan),
                      **(pose_to_row(e["T"]) if "T" in e else nan_pose),
                      "n_evaluated": e["n_evaluated"], "reason": e["reason"]})
     df = pd.DataFrame(rows, columns=[c for c in COLUMNS if c not in ("rank", "chosen")])
@@ -239,7 +349,7 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         df["rank"], df["chosen"] = pd.Series(dtype="int64"), pd.Series(dtype="bool")
     df = df[COLUMNS].reset_index(drop=True)
     ints = ["blob_id", "hyp_id", "view_id", "n_evaluated", "rank"]
-    floats = ["cost", "depth_scale", "du_px", "dv_px"] + list(POSE_COLUMNS)
+    floats = ["cost", "fdcm_cost", "backward_cost", "depth_scale", "du_px", "dv_px"] + list(POSE_COLUMNS)
     return {"selection": df.astype({**{c: "int64" for c in ints}, **{c: "float64" for c in floats},
                                     "model_id": "str", "pose_source": "str", "reason": "str",
                                     "chosen": "bool"})}

@@ -44,9 +44,10 @@ bytes_*         int    bytes of dt3, idt3, dt3_smooth (float32) — Table 4
 ``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) float32 px, ``roi_{i}/idt3``
 (N,h,w) float32 px² (same shape: IDT3 of bin i at a pixel integrates along bin i's
 rasterized line up to and including that pixel, from where the line enters the ROI),
-``roi_{i}/dt3_smooth`` (N,h,w) float32; attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
+``roi_{i}/dt3_smooth`` (N,h,w) float32, ``roi_{i}/segments`` (S,4) float32 — the ROI's LSD
+segments (x0,y0,x1,y1) in frame px (the selection's image → template term); attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
 ``origin`` [x0,y0], ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``; root attrs:
-``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``orientation`` (the convention,
+``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``dt_mask``, ``orientation`` (the convention,
 in words), ``dropped`` ({hyp_id: reason}).
 """
 from __future__ import annotations
@@ -263,7 +264,7 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     tree = ArrayTree()
     tree.attrs[""] = to_jsonable({"n_bins": int(p["n_bins"]), "truncate_px": float(p["truncate_px"]),
                                   "penalty_px_per_bin": float(p["penalty_px_per_bin"]),
-                                  "orientation": ORIENTATION,
+                                  "dt_mask": p["dt_mask"], "orientation": ORIENTATION,
                                   "dropped": {str(k): v for k, v in sorted(dropped.items())}})
     rows = []
     for i, (roi, T) in enumerate(zip(rois, results)):
@@ -271,6 +272,7 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
         tree[f"{g}/dt3"] = T.dt3
         tree[f"{g}/idt3"] = T.idt3
         tree[f"{g}/dt3_smooth"] = T.dt3_smooth
+        tree[f"{g}/segments"] = np.asarray(T.segments, np.float32).reshape(-1, 4)
         tree.attrs[g] = to_jsonable({"box": list(T.box), "origin": list(T.origin), "n_bins": T.n_bins,
                                      "truncate_px": T.truncate_px,
                                      "penalty_px_per_bin": T.penalty_px_per_bin})
@@ -296,4 +298,6 @@ def roi_tensors(tensors: ArrayTree, roi_id: int) -> chamfer.DistanceTensors:
         dt3=np.asarray(tensors[f"{g}/dt3"]), idt3=np.asarray(tensors[f"{g}/idt3"]),
         dt3_smooth=np.asarray(tensors[f"{g}/dt3_smooth"]) if f"{g}/dt3_smooth" in tensors else None,
         origin=tuple(int(v) for v in a["origin"]), truncate_px=float(a["truncate_px"]),
-        penalty_px_per_bin=float(a["penalty_px_per_bin"]), segments=np.zeros((0, 4), np.float32))
+        penalty_px_per_bin=float(a["penalty_px_per_bin"]),
+        segments=(np.asarray(tensors[f"{g}/segments"], np.float32).reshape(-1, 4)
+                  if f"{g}/segments" in tensors else np.zeros((0, 4), np.float32)))

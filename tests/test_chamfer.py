@@ -183,3 +183,19 @@ def test_build_tensors_roi_is_crop_of_frame_coordinates():
     assert T.dt3[horiz, 10, 50 - 20] < 1.5
     assert T.dt3[horiz, 10 + 20, 50 - 20] > 10
     assert (T.segments[:, [0, 2]] >= 20).all() and (T.segments[:, [1, 3]] >= 15).all()
+
+
+def test_segment_tensors_equal_build_tensors_on_its_segments_and_ignore_far_segments():
+    img = _rect_image()
+    full = ch.build_tensors(img, None, smooth=False)
+    got = ch.segment_tensors(full.segments, (0, 0, img.shape[1], img.shape[0]))
+    np.testing.assert_array_equal(got.dt3, full.dt3)
+    np.testing.assert_array_equal(got.idt3, full.idt3)
+    # a segment beyond the truncation reach of the box changes nothing (and does not fail)
+    far = np.vstack([full.segments, [[400.0, 10.0, 450.0, 12.0]]]).astype(np.float32)
+    np.testing.assert_array_equal(ch.segment_tensors(far, (0, 0, 160, 120)).dt3, full.dt3)
+    # a sub-box: frame-pixel origin, exact farther than the truncation reach inside the box
+    sub = ch.segment_tensors(full.segments, (40, 30, 150, 110))
+    assert sub.origin == (40, 30) and sub.dt3.shape == (60, 80, 110)
+    r = 32
+    np.testing.assert_array_equal(sub.dt3[:, r:80 - r, r:110 - r], full.dt3[:, 30 + r:110 - r, 40 + r:150 - r])

@@ -1,7 +1,10 @@
 """Tests of stages/selection.py: FDCM model selection on rendered frames of known lamps."""
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
+
+from lampflow import chamfer
 
 from lampflow.templatedb import camera_dir_O
 from lampflow.transforms import pose_from_row, pose_to_row, poses_from_table
@@ -92,3 +95,37 @@ def test_dropped_hypotheses_appear_with_reason(catalogue, templates):
     sel = sstage.select_models(CAMERA, hyp, templates, tens["rois"], tens["tensors"], {})["selection"]
     assert len(sel) == 1 and sel.reason.item() == "off_image" and np.isnan(sel.cost.item())
     assert not sel.chosen.item()
+
+
+def test_backward_cost_tells_a_template_from_its_sub_template():
+    # image: a bright rectangle crossed by a dark bar; template A = the rectangle and
+    # the bar's edges, template B = the rectangle only (a sub-template of the image)
+    img = np.full((160, 220), 40, np.uint8)
+    cv2.rectangle(img, (40, 40), (180, 120), 230, -1)
+    cv2.rectangle(img, (100, 40), (112, 120), 90, -1)
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    T = chamfer.build_tensors(img, None)
+    rect = np.array([[40, 40, 180, 40], [180, 40, 180, 120], [180, 120, 40, 120], [40, 120, 40, 40]], float)
+    bar = np.array([[100, 40, 100, 120], [112, 40, 112, 120]], float)
+    full = np.vstack([rect, bar])
+    zero = np.zeros((1, 2))
+    fwd_a, fwd_b = sstage.template_costs(T, full, zero)[0], sstage.template_costs(T, rect, zero)[0]
+    assert fwd_a < 0.1 and fwd_b < 0.1 and abs(fwd_a - fwd_b) < 0.01   # template → image: both fit
+    back_a, back_b = sstage.backward_cost(T, full, 3.0), sstage.backward_cost(T, rect, 3.0)
+    assert back_a < 0.08 and back_b > 3 * back_a  # image → template: B leaves the bar unexplained
+    # image edges far outside the template's hull do not count
+    assert sstage.backward_cost(T, rect + [300, 0, 300, 0], 3.0) == 0.0
+
+
+def test_emitter_interior_marks_only_segments_across_the_emitter(catalogue):
+    T = lamp_pose(VIEWS[0])
+    em = np.asarray(catalogue.models["model_1"].emitter_corners, float)   # 1.23 × 0.16 m rectangle
+    L, W = em[:, 0].max(), em[:, 1].max()
+    segs_O = np.array([[0.2, -W, 0, 0.2, W, 0],                 # a louvre blade across the opening
+                       [-L, -W, 0, L, -W, 0],                   # the emitter's own long side
+                       [0.2, W + 0.05, 0, 0.2, W + 0.2, 0],     # outside, beyond the long side
+                       [-0.1, 0.0, 0, 0.1, 0.0, 0]])            # fully inside
+    uv = CAMERA.project(T, segs_O.reshape(-1, 3)).reshape(-1, 4)
+    got = sstage.emitter_interior(CAMERA, T, em, uv, 2.0)
+    assert got.tolist() == [True, False, False, True]
+    assert not sstage.emitter_interior(CAMERA, T, em, uv, 1e4).any()   # margin wider than the emitter

@@ -111,13 +111,19 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         assert r.bytes_dt3 == tree[f"{g}/dt3"].nbytes and r.n_segments > 4
         assert r.total_ms >= r.edge_ms + r.dist_ms + r.rec_ms + r.integ_ms + r.smth_ms - 1e-6
         assert 0 <= tree[f"{g}/dt3"].min() and tree[f"{g}/dt3"].max() <= 30.0
+        seg = tree[f"{g}/segments"]  # the ROI's LSD segments, frame px, inside the box
+        assert seg.shape == (r.n_segments, 4) and seg.dtype == np.float32
+        assert (seg[:, 0::2] >= r.x0 - 1).all() and (seg[:, 0::2] <= r.x1).all()
+        assert (seg[:, 1::2] >= r.y0 - 1).all() and (seg[:, 1::2] <= r.y1).all()
+        back = tstage.roi_tensors(tree, r.roi_id)
+        np.testing.assert_array_equal(back.segments, seg)
 
 
 def test_parallel_rois_give_identical_tensors(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
     a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
     b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 2})
-    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6
+    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 8  # 2 ROIs × 4 arrays
     for k in a["tensors"]:
         np.testing.assert_array_equal(a["tensors"][k], b["tensors"][k])
     cols = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments"]
