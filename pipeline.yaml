@@ -55,6 +55,8 @@ stages:
       hist_smooth: 11           # paper: 11-sample moving average of the normalized histogram
       b_upper: 1.0              # paper B_u (T_L: end of the dense background, see stages/candidates.py)
       b_lower: 0.015            # paper B_l (T_U: first rise of the histogram after T_L)
+      require_peak: true        # a contour needs a saturated core (>= max(T_P, peak_min_level)) to get hypotheses (stages/candidates.py)
+      peak_min_level: 230       # grey level floor of that core
       opening_kernel: 3         # px, elliptic structuring element of the opening
       merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
       min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
@@ -65,7 +67,8 @@ stages:
       tilt_max_deg: 90.0
       distance_min_m: 0.3
       distance_max_m: 15.0
-      max_reproj_px: 3.0        # RMS corner reprojection error of the PnP pose
+      max_reproj_px: 3.0        # RMS corner reprojection error of the PnP pose ...
+      max_reproj_rel: 0.02      # ... or this fraction of the polygon's longest side, whichever is larger
       pnp_method: planar_lm     # both planar-ambiguity poses, LM-refined (paper: iterative; see stages/candidates.py)
     code: [stages/candidates.py, lampflow/polyfit.py, lampflow/catalogue.py, lampflow/transforms.py]
 
@@ -109,6 +112,8 @@ stages:
       search_step_px: 2         # px, translation grid step (FDCM: 2)
       depth_search_frac: 0.1    # PnP distance searched within +-this fraction ...
       depth_search_steps: 2     # ... in this many steps each way (0: PnP distance only)
+      backward_weight: 0.5      # cost = (1-w) FDCM + w image->template cost; 0 = FDCM only (measured: stages/selection.py)
+      backward_region_px: 3.0   # px around the projected template whose image segments the backward cost charges
     code: [stages/selection.py, stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
 
   refinement:
@@ -125,13 +130,24 @@ stages:
     outputs:
       detections: parquet
     params:
-      max_iterations: 50        # D2CO: 50-100 LM iterations
-      huber_delta: 1.0          # px (D2CO)
-      loss: huber               # robust loss of least_squares (D2CO: huber; cauchy measured as an alternative)
-      score_threshold: 0.6      # accept a detection at score >= this (D2CO ~0.6; see benchmarks/refinement.py)
+      max_iterations: 100       # D2CO: 50-100 LM iterations (50: the rendered model_1 test case stops 3.5 cm off)
+      huber_delta: 1.0          # px, f_scale of the robust loss (D2CO: huber 1.0)
+      loss: huber               # D2CO's; arctan (f_scale 2) measured: same demo pose error, narrower basin (tests/test_refinement.py case 2 fails)
+      score_threshold: 0.6      # accept a detection at phi >= this (D2CO ~0.6; ROC in benchmarks/refinement.py)
+      coverage_threshold: 0.0   # ... and edge coverage F >= this (stages/refinement.py)
       grad_threshold: 0.02      # normalised gradient magnitude (intensity in [0,1] per px) a scored point needs
       offimage_score: 0.6       # score of a point projected outside the image (D2CO)
-      runner_up_margin: 0.05    # also refine models whose FDCM cost is within this of the chosen one ([0,1] units)
+      runner_up_margin: 1.0     # refine every model whose FDCM cost is within this of the chosen one ([0,1] units): all
+      refine_missing_models: true   # also refine catalogue models FDCM had no hypothesis for (depth scaled by emitter size)
+      prune_after_iterations: 0 # >0: all models get this many iterations, only the best prune_keep the rest
+      prune_keep: 2
+      identify_by: phi_f        # the blob's model maximises phi * coverage F (phi | f | phi_f | phi_r)
+      coverage_radius_px: 2.0   # px, an edge within this (similar direction) explains a point / is explained
+      coverage_bins: 8          # orientation bins over [0, pi) of the coverage match (same or adjacent bin)
+      edge_low: 0.02            # Canny hysteresis thresholds of the coverage edges, normalised gradient units
+      edge_high: 0.05
+      exclude_suspension: true  # template points beyond the body height (wires, canopy) are not used
+      exclude_behind_emitter: true  # template points seen through the lit emitter polygon are not used
       reselect_every: 10        # iterations between template-view re-selections
       max_points: 300           # template points per optimisation round (evenly strided)
       min_depth_m: 0.1          # cheirality bound on t_z

@@ -2,11 +2,13 @@
 
 Mode ``oracle`` (the one implemented): for every lamp of every frame that is eligible
 (visible fraction ≥ 0.9, distance ≤ 10 m, elevation ≥ 10°), the coarse pose handed to
-refinement is the ground-truth ``T_C_O`` perturbed (σ = 1.5° per axis, 2 cm per axis —
-the size of an FDCM/PnP error), the same for *every* catalogue model (so all models are
-refined and the score alone identifies the lamp), the ROI tensor is built with
-lampflow.chamfer over the projected bounding box of all models; then
-``refine_detections`` runs exactly as in the pipeline. This isolates refinement +
+refinement is the ground-truth ``T_C_O`` perturbed (``--sigma-r`` deg, ``--sigma-t`` m
+per axis; default 1.5° / 2 cm, the size of a good FDCM/PnP error — on the demo survey
+FDCM's coarse poses are off by a median 5–20 cm, so try ``--sigma-t 0.05``), the same
+for *every* catalogue model (so all models are refined and the scores alone identify the
+lamp), the ROI tensor is built with lampflow.chamfer over the projected bounding box of
+all models with the ``tensors`` stage's parameters; then ``refine_detections`` runs
+exactly as in the pipeline. This isolates refinement +
 scoring from the candidates/selection stages. Prints identification accuracy, pose
 error vs ground truth (emitter symmetry accounted for), ROC AUC of the score
 (correct vs wrong identification), ms per refined candidate and per frame, iterations,
@@ -16,8 +18,10 @@ Usage::
 
     python benchmarks/refinement.py --survey DIR/survey.yaml --templates db.pkl [--frames 24]
 
-``--templates`` is a pickle of ``(dict(db), db.attrs)`` of the templates stage output
+``--templates`` is a templates-stage ``db.zarr`` directory of a lampflow cache
+(``CACHE/objects/templates/<key>/db.zarr``), or a pickle of ``(dict(db), db.attrs)``
 (built once with ``build_templates`` if the file does not exist; that takes minutes).
+``--csv`` writes one row per detection (with every refined model's φ, coverage and pose).
 """
 from __future__ import annotations
 
@@ -46,8 +50,14 @@ from lampflow.transforms import invert, pose_from_row, pose_from_tq, pose_to_row
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def stage_params() -> dict:
-    return yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"]["refinement"]["params"]
+def stage_params(stage: str = "refinement") -> dict:
+    return yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"][stage]["params"]
+
+
+def roc_points(pos: np.ndarray, neg: np.ndarray, thresholds) -> list[tuple[float, float, float]]:
+    """(threshold, true-positive rate, false-positive rate) of ``score >= threshold``."""
+    return [(float(t), float(np.mean(pos >= t)) if len(pos) else float("nan"),
+             float(np.mean(neg >= t)) if len(neg) else float("nan")) for t in thresholds]
 
 
 def roc_auc(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -65,12 +75,19 @@ def main() -> None:
     ap.add_argument("--templates", required=True)
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=1, help="use every n-th frame")
     ap.add_argument("--param", action="append", default=[], help="name=value override")
+    ap.add_argument("--sigma-t", type=float, default=0.02, help="m per axis, coarse-pose translation noise")
+    ap.add_argument("--sigma-r", type=float, default=1.5, help="deg per axis, coarse-pose rotation noise")
+    ap.add_argument("--csv", default=None)
     a = ap.parse_args()
     sdir = Path(a.survey).parent
     survey = yaml.safe_load(Path(a.survey).read_text())
     cat, _ = load_catalogue((sdir / survey["catalogue"]).resolve())
-    if Path(a.templates).exists():
+    if Path(a.templates).is_dir():
+        from lampflow.cache import read_zarr
+        db = read_zarr(Path(a.templates))
+    elif Path(a.templates).exists():
         d, at = pickle.load(open(a.templates, "rb"))
         db = ArrayTree(d, attrs=at)
     else:
@@ -83,6 +100,7 @@ def main() -> None:
     vis = pd.read_csv(gt / "visibility.csv")
     cp = np.loadtxt(gt / "camera_poses.tum")
     params = stage_params()
+    tp = stage_params("tensors")
     for kv in a.param:
         k, v = kv.split("=", 1)
         params[k] = type(params[k])(v) if not isinstance(params[k], bool) else v == "true"
@@ -96,6 +114,8 @@ def main() -> None:
         fid += 1
         if not ok or (a.frames is not None and fid >= a.frames):
             break
+        if fid % max(a.stride, 1):
+            continue
         frame = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         v = vis[(vis.frame_id == fid) & (vis.visible_fraction >= 0.9) & (vis.distance_m <= 10)
                 & (vis.elevation_deg >= 10)]
@@ -108,14 +128,16 @@ def main() -> None:
             T = invert(T_W_C) @ pose_from_tq([L.x, L.y, L.z, L.qx, L.qy, L.qz, L.qw])
             truth[b] = (r, L.model_id, T)
             Tp = T.copy()
-            Tp[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(1.5)).as_matrix() @ T[:3, :3]
-            Tp[:3, 3] += rng.normal(size=3) * 0.02
+            Tp[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(a.sigma_r)).as_matrix() @ T[:3, :3]
+            Tp[:3, 3] += rng.normal(size=3) * a.sigma_t
             uv = np.concatenate([cam.project(Tp, np.asarray(db[f"models/{m}/bbox_extent_O"], float))
                                  for m in models])
             box = (int(np.floor(uv[:, 0].min() - 20)), int(np.floor(uv[:, 1].min() - 20)),
                    int(np.ceil(uv[:, 0].max() + 20)), int(np.ceil(uv[:, 1].max() + 20)))
             t0 = time.perf_counter()
-            tens = chamfer.build_tensors(frame, box, penalty_px_per_bin=6 * np.pi / 60)
+            tens = chamfer.build_tensors(frame, box, n_bins=int(tp["n_bins"]), truncate_px=float(tp["truncate_px"]),
+                                         penalty_px_per_bin=float(tp["penalty_px_per_bin"]),
+                                         dt_mask=tp["dt_mask"], min_segment_px=float(tp["min_segment_px"]))
             tensors[f"roi_{b}/dt3_smooth"] = tens.dt3_smooth
             x0, y0, x1, y1 = tens.box
             rois.append({"roi_id": b, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "blob_ids": json.dumps([b])})
@@ -136,7 +158,7 @@ def main() -> None:
                          "score": d.score, "accepted": d.accepted, "iterations": d.iterations,
                          "converged": d.converged, "e_t": e_t, "e_r": e_r,
                          "distance_m": r.distance_m, "elevation_deg": r.elevation_deg,
-                         "scores": d.scores})
+                         "scores": d.scores, "coverage": d.coverage, "fit": d.fit})
     df = pd.DataFrame(recs)
     if not len(df):
         print("no eligible lamps")
@@ -157,20 +179,34 @@ def main() -> None:
           f"{allok.e_r.median():.2f} deg")
     # AUC: the identified model's score, correct vs wrong; and true-model vs wrong-model scores
     print(f"ROC AUC score(correct id) vs score(wrong id): {roc_auc(df[df.correct].score.values, df[~df.correct].score.values):.4f}")
-    pos, neg = [], []
+    pos, neg, pos_id, neg_id = [], [], [], []
     for r in df.itertuples(index=False):
         s = json.loads(r.scores)
+        fit = json.loads(r.fit)
         pos.append(s[r.true])
         neg.extend(v for m, v in s.items() if m != r.true)
-    print(f"ROC AUC score(true model) vs score(other models) over all refined: {roc_auc(np.array(pos), np.array(neg)):.4f}")
+        pos_id.append(fit[r.true]["id"])
+        neg_id.extend(v["id"] for m, v in fit.items() if m != r.true)
+    print(f"ROC AUC phi(true model) vs phi(other models) over all refined: {roc_auc(np.array(pos), np.array(neg)):.4f}")
+    print(f"ROC AUC id_score(true model) vs id_score(other models): {roc_auc(np.array(pos_id), np.array(neg_id)):.4f}")
+    print(f"ROC AUC coverage(correct id) vs coverage(wrong id): "
+          f"{roc_auc(df[df.correct].coverage.values, df[~df.correct].coverage.values):.4f}")
+    for name, fn in (("phi", lambda v: v["phi"]), ("f", lambda v: v["f"]), ("phi_f", lambda v: v["phi"] * v["f"]),
+                     ("phi_r", lambda v: v["phi"] * v["r"])):
+        acc = np.mean([max(f, key=lambda m: fn(f[m])) == t for f, t in
+                       zip((json.loads(x) for x in df.fit), df.true)])
+        print(f"  identification by {name:6s}: {acc:.4f}")
     thr = params["score_threshold"]
     print(f"accepted at threshold {thr}: {df.accepted.mean():.3f}; accuracy among accepted {df[df.accepted].correct.mean():.4f}")
     for t in (0.5, 0.6, 0.7, 0.8):
         acc = df[df.score >= t]
         print(f"  threshold {t}: keeps {len(acc) / len(df):.3f}, accuracy {acc.correct.mean() if len(acc) else float('nan'):.4f}")
-    print(f"iterations per refined model: median {df.iterations.median():.0f}, converged {df.converged.mean():.3f}")
+    its = [v["it"] for x in df.fit for v in json.loads(x).values()]
+    print(f"iterations per refined model: median {np.median(its):.0f}, identified model converged {df.converged.mean():.3f}")
     print(f"ms per frame (refinement stage only): median {np.median(frame_ms):.1f}; "
-          f"ms per refined candidate: {np.sum(frame_ms) / n_ref:.1f}")
+          f"ms per refined candidate: {np.sum(frame_ms) / n_ref:.1f}; load {os.getloadavg()[0]:.1f}")
+    if a.csv:
+        df.to_csv(a.csv, index=False)
     df["dist_bin"] = pd.cut(df.distance_m, [0, 3, 5, 7.5, 10])
     df["elev_bin"] = pd.cut(df.elevation_deg, [10, 20, 30, 45, 90])
     print(df.groupby("dist_bin", observed=True).agg(n=("correct", "size"), acc=("correct", "mean"),

@@ -361,3 +361,102 @@ def score_pose(gradient: ImageGradient, camera: Camera, T_C_O: np.ndarray,
     uv, th = project_edges(camera, T_C_O[:3, :3], T_C_O[:3, 3], points, dirs, direction_step_m)
     return float(score_points(gradient, uv, th, grad_threshold=grad_threshold,
                               offimage_score=offimage_score).mean())
+
+
+# --------------------------------------------------------------------------------------
+# Edge coverage (an identification term added to the paper's score; see stages/refinement.py)
+#
+# φ only asks whether the model's points lie on image edges: a smaller model whose
+# outline fits inside a bigger lamp (model_3 inside model_1; model_1 inside model_4,
+# same emitter, narrower frame, no louvres) scores as high as the true one. Coverage
+# adds the converse: of the image edges inside the lamp's image region, which fraction
+# the model explains. Both directions count a match when an edge of similar direction
+# (same or adjacent of ``n_bins`` orientation bins over [0, π)) lies within ``radius_px``;
+# the tolerance (not φ's exact-pixel gradient) is what makes sub-pixel structures such
+# as 2 mm louvres count. Image edges: OpenCV Canny with hysteresis thresholds in the
+# same normalised-gradient units as ``grad_threshold`` (Sobel's response to a unit
+# slope of the 0..255 image is 8: threshold·255·8).
+
+
+@dataclass
+class EdgeMap:
+    """Canny edges of a frame with the orientation bin of each edge's direction.
+
+    ``bins`` (H, W) int8: orientation bin of the edge direction (gradient + π/2, mod π)
+    in ``n_bins`` bins, −1 where there is no edge pixel.
+    """
+
+    bins: np.ndarray
+    n_bins: int
+
+    @classmethod
+    def from_image(cls, image: np.ndarray, gradient: ImageGradient, low: float = 0.02,
+                   high: float = 0.05, n_bins: int = 8) -> "EdgeMap":
+        img = np.ascontiguousarray(image, np.uint8)
+        e = cv2.Canny(img, low * 255 * 8, high * 255 * 8, L2gradient=True) > 0
+        theta = np.mod(gradient.direction + np.pi / 2, np.pi)
+        b = np.minimum((theta * (n_bins / np.pi)).astype(np.int16), n_bins - 1).astype(np.int8)
+        b[~e] = -1
+        return cls(bins=b, n_bins=int(n_bins))
+
+
+def _bin_distances(bins: np.ndarray, n_bins: int) -> np.ndarray:
+    """(n_bins, h, w) distance (px) to the nearest marked pixel of bin b−1, b or b+1 (cyclic)."""
+    h, w = bins.shape
+    dt = np.empty((n_bins, h, w), np.float32)
+    for b in range(n_bins):
+        free = np.where(bins == b, 0, 255).astype(np.uint8)
+        dt[b] = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) if (free == 0).any() \
+            else np.float32(1e6)
+    return np.minimum(np.minimum(dt, np.roll(dt, 1, axis=0)), np.roll(dt, -1, axis=0))
+
+
+@dataclass
+class Coverage:
+    """Edge agreement of a projected model: ``precision`` fraction of its (in-image) points
+    with an image edge nearby, ``recall`` fraction of the region's image edge pixels with a
+    model point nearby, ``f`` their harmonic mean, ``n_edges`` image edge pixels counted."""
+
+    precision: float
+    recall: float
+    f: float
+    n_edges: int
+
+
+def edge_coverage(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region: np.ndarray,
+                  radius_px: float = 2.0) -> Coverage:
+    """Coverage of projected model points ``uv`` (N,2) px with directions ``theta_dir`` (rad)
+    against the image edges inside the polygon ``region`` (M,2) px (the lamp's image region,
+    common to every model compared for a blob)."""
+    H, W = edges.bins.shape
+    B = edges.n_bins
+    pad = int(np.ceil(radius_px)) + 2
+    x0 = int(max(0, np.floor(min(region[:, 0].min(), uv[:, 0].min())) - pad))
+    y0 = int(max(0, np.floor(min(region[:, 1].min(), uv[:, 1].min())) - pad))
+    x1 = int(min(W, np.ceil(max(region[:, 0].max(), uv[:, 0].max())) + pad + 1))
+    y1 = int(min(H, np.ceil(max(region[:, 1].max(), uv[:, 1].max())) + pad + 1))
+    if x1 <= x0 or y1 <= y0 or len(uv) == 0:
+        return Coverage(0.0, 0.0, 0.0, 0)
+    img_bins = edges.bins[y0:y1, x0:x1]
+    h, w = img_bins.shape
+    # model points → pixels of the crop, with their bins
+    pu = np.rint(uv[:, 0] - x0).astype(np.int64)
+    pv = np.rint(uv[:, 1] - y0).astype(np.int64)
+    inside = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+    pb = np.minimum((np.mod(theta_dir, np.pi) * (B / np.pi)).astype(np.int64), B - 1)
+    if not inside.any():
+        return Coverage(0.0, 0.0, 0.0, 0)
+    d_img = _bin_distances(img_bins, B)
+    prec = float(np.mean(d_img[pb[inside], pv[inside], pu[inside]] <= radius_px))
+    model_bins = np.full((h, w), -1, np.int8)
+    model_bins[pv[inside], pu[inside]] = pb[inside]
+    d_mod = _bin_distances(model_bins, B)
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(mask, np.rint(region - [x0, y0]).astype(np.int32).reshape(-1, 1, 2), 1)
+    ev, eu = np.nonzero((mask > 0) & (img_bins >= 0))
+    if len(ev) == 0:
+        rec = 1.0
+    else:
+        rec = float(np.mean(d_mod[img_bins[ev, eu], ev, eu] <= radius_px))
+    f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
+    return Coverage(prec, rec, f, int(len(ev)))

@@ -1,12 +1,43 @@
 """Stage ``refinement`` (per frame): D²CO pose refinement, scoring and lamp identification (paper §3.4).
 
-For every blob of the frame's ``selection`` table, the FDCM-chosen model (rank 0) — and
-every runner-up model whose FDCM cost is within ``runner_up_margin`` of the chosen one's,
-where FDCM's choice is not clear-cut — is refined from its coarse pose by D²CO on the
-blob's ROI tensor (``lampflow.d2co.refine_pose``), then scored (``lampflow.d2co.score_pose``)
-with the points of the template view nearest the refined pose. The blob's lamp model is
-the refined model with the highest score; the detection is accepted when that score is at
-least ``score_threshold``.
+For every blob of the frame's ``selection`` table, the FDCM-chosen model (rank 0), every
+runner-up model whose FDCM cost is within ``runner_up_margin`` of the chosen one's and —
+with ``refine_missing_models`` — every catalogue model FDCM had no hypothesis for (the
+candidates stage's PnP filters drop a model's hypotheses independently; such a model
+starts from the chosen model's coarse pose with the translation scaled by the square
+root of the emitter-area ratio: the same image polygon is a bigger emitter farther
+away) is refined by D²CO on the blob's ROI tensor (``lampflow.d2co.refine_pose``) and
+scored with the points of the template view nearest the refined pose.
+
+Template points used (refinement and scoring alike):
+
+* ``exclude_suspension``: points beyond the body height (``meta.dimensions_m[2]``) —
+  wires, rods, canopy — are dropped. The suspension length is the installation's, not the
+  model's (scenes hang the same model 0.4 or 0.5 m), and 4 mm wires are ≤ 1 px wide at
+  survey distances; measured on the demo survey they made half of model_1/model_2's
+  points and pulled D²CO off by decimetres (benchmarks/refinement.py).
+* ``exclude_behind_emitter``: points seen *through* the lit emitter polygon are dropped
+  (:func:`behind_emitter`): the saturated emitter hides what lies behind it (model_4's
+  louvre blades and recessed reflector), which the template's depth test cannot know
+  because in the mesh the emitter of a louvred luminaire is an opening.
+
+Scores per refined model:
+
+* ``phi`` — the paper's score, unchanged: mean over points of |cos(g − n)| with D²CO's
+  rules for weak gradient (0) and off-image points (``offimage_score``), see
+  ``lampflow.d2co``.
+* edge coverage (added term, ``lampflow.d2co.edge_coverage``): precision = fraction of the
+  model's points with a Canny edge of similar direction within ``coverage_radius_px``;
+  recall = fraction of the Canny edge pixels inside the blob's lamp region (convex hull of
+  every refined model's projection, the same region for all models of the blob) that a
+  model point explains; F = their harmonic mean. φ alone cannot see a smaller model whose
+  outline fits inside a bigger lamp (model_3 in model_1, model_1 in model_4): recall can.
+
+The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F); the detection is
+accepted when φ ≥ ``score_threshold`` and F ≥ ``coverage_threshold``. Optional
+coarse-to-fine over models (``prune_after_iterations`` > 0): every model gets that many
+iterations, only the best ``prune_keep`` by the identification score get the rest
+(measured on the demo: 0.58× the time, one identification in 98 lost — off by default).
 
 Output ``detections`` (parquet), one row per blob that had at least one selected model
 (docs/CONTRACTS.md §4):
@@ -14,38 +45,43 @@ Output ``detections`` (parquet), one row per blob that had at least one selected
 ==================  ==========================================================================
 ``det_id``          0-based index of the detection in the frame
 ``blob_id``         the candidate blob
-``model_id``        identified model (highest score)
+``model_id``        identified model (highest ``identify_by`` value)
 ``tx..qw``          refined ``T_C_O`` (camera ← lamp), m and scalar-last quaternion
-``score``           D²CO score φ ∈ [0, 1] of that model's refined pose
+``score``           D²CO score φ ∈ [0, 1] of that model's refined pose (the paper's)
 ``iterations``      optimizer iterations spent on that model
 ``converged``       the optimizer stopped on a tolerance with a stable template view
-``accepted``        ``score >= score_threshold``
+``accepted``        ``score >= score_threshold`` and ``coverage >= coverage_threshold``
 ``reason``          "" when accepted, else ``score_below_threshold`` / ``no_tensor``
-``scores``          JSON ``{model_id: score}`` of every model refined for the blob
+``scores``          JSON ``{model_id: φ}`` of every model refined for the blob
 ``distance_m``      ‖t‖ of the refined pose, m
 ``elevation_deg``   angle between the line of sight (lamp → camera) and the lamp's emitter
                     plane (O's xy plane), degrees; 90 = seen straight from below
 ``fdcm_model_id``   (extra) the model FDCM chose (rank 0), to show what refinement changed
+``coverage``        (extra) edge-coverage F of the identified model
+``id_score``        (extra) the ``identify_by`` value of the identified model
+``fit``             (extra) JSON ``{model_id: {phi, p, r, f, id, it, pose}}`` per refined model
 ==================  ==========================================================================
-
-Score rules (gradient threshold, off-image points): see ``lampflow.d2co``.
 """
 from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pandas as pd
+from shapely import contains_xy
+from shapely.geometry import Polygon
 
 from lampflow.artifacts import ArrayTree
 from lampflow.camera import Camera
-from lampflow.d2co import DistanceTensor, ImageGradient, refine_pose, score_pose
+from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, edge_coverage,
+                           project_edges, refine_pose, score_points)
 from lampflow.templatedb import nearest_views, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row
 
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
                       "converged", "accepted", "reason", "scores", "distance_m",
-                      "elevation_deg", "fdcm_model_id"])
+                      "elevation_deg", "fdcm_model_id", "coverage", "id_score", "fit"])
 
 
 def empty_detections() -> pd.DataFrame:
@@ -55,7 +91,7 @@ def empty_detections() -> pd.DataFrame:
         df[c] = df[c].astype("int64")
     for c in ("converged", "accepted"):
         df[c] = df[c].astype(bool)
-    for c in ("model_id", "reason", "scores", "fdcm_model_id"):
+    for c in ("model_id", "reason", "scores", "fdcm_model_id", "fit"):
         df[c] = df[c].astype(object)
     return df
 
@@ -69,15 +105,106 @@ class TemplateViews:
     relative to the lamp, not on the in-plane roll.
     """
 
-    def __init__(self, db: ArrayTree, model_id: str):
+    def __init__(self, db: ArrayTree, model_id: str, z_min_O: float = -np.inf,
+                 emitter_xy: np.ndarray | None = None, emitter_margin_m: float = 0.003):
         sub = db.subtree(f"models/{model_id}")
         self.model = {k: np.asarray(sub[k]) for k in ("view_dir_O", "pt_offsets", "points",
                                                         "point_dirs")}
+        self.z_min_O = float(z_min_O)
+        self._views: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.emitter = None
+        if emitter_xy is not None and len(emitter_xy) >= 3:
+            poly = Polygon(np.asarray(emitter_xy, float)[:, :2]).buffer(-float(emitter_margin_m))
+            self.emitter = poly if not poly.is_empty else None
+
+    def view(self, v: int):
+        if v not in self._views:
+            pts, dirs = view_slice(self.model, v, "points")
+            pts, dirs = np.asarray(pts, float), np.asarray(dirs, float)
+            keep = pts[:, 2] >= self.z_min_O
+            self._views[v] = (pts[keep], dirs[keep])
+        return self._views[v]
 
     def __call__(self, T_C_O: np.ndarray):
         v = int(nearest_views(self.model, T_C_O, k=1)[0][0])
-        pts, dirs = view_slice(self.model, v, "points")
-        return v, np.asarray(pts, float), np.asarray(dirs, float)
+        pts, dirs = self.view(v)
+        if self.emitter is not None and len(pts):
+            keep = ~behind_emitter(pts, T_C_O, self.emitter)
+            pts, dirs = pts[keep], dirs[keep]
+        return v, pts, dirs
+
+
+def behind_emitter(points_O: np.ndarray, T_C_O: np.ndarray, emitter, eps_m: float = 1e-3) -> np.ndarray:
+    """Mask of points seen *through* the emitter polygon (frame O, z = 0) from the camera.
+
+    The lit emitter is the brightest, usually saturated, surface in view (what the
+    candidates stage thresholds): structure behind it — a recessed reflector, louvre
+    blades seen through the opening — does not show as edges. A point on or above the
+    emitter plane (z < eps, O's +z points to the floor) is hidden when the ray from the
+    camera to it crosses z = 0 inside the emitter polygon (shrunk by a margin, so the
+    opening's rim stays): louvre blades' bottom edges lie on the plane itself. The template views'
+    depth test cannot know this: in the mesh the emitter of a louvred luminaire is an
+    opening.
+    """
+    c = -T_C_O[:3, :3].T @ T_C_O[:3, 3]
+    P = np.asarray(points_O, float)
+    above = P[:, 2] < eps_m
+    out = np.zeros(len(P), bool)
+    if c[2] <= 0 or not above.any():
+        return out
+    Pa = P[above]
+    s = c[2] / (c[2] - Pa[:, 2])
+    x = c[0] + s * (Pa[:, 0] - c[0])
+    y = c[1] + s * (Pa[:, 1] - c[1])
+    out[above] = contains_xy(emitter, x, y)
+    return out
+
+
+def body_z_min(catalogue, model_id: str) -> float:
+    """Lowest z (frame O, m) of the luminaire body: the suspension (wires, rods, canopy)
+    lies beyond the body height ``meta.dimensions_m[2]`` (catalogue: body without
+    suspension) towards the ceiling (−z). Suspension length depends on the installation
+    (scenes hang the same model 0.4 or 0.5 m), and 4 mm wires are ≤ 1 px wide at survey
+    distances, so their template points are excluded from refinement and scoring. The
+    4 mm tolerance is the synthetic builder's (lampflow/synth/build.py)."""
+    models = getattr(catalogue, "models", None) or {}
+    m = models.get(model_id)
+    dims = (getattr(m, "meta", None) or {}).get("dimensions_m") if m is not None else None
+    if dims is None or len(dims) < 3:
+        return -np.inf
+    return -(float(dims[2]) + 0.004)
+
+
+def catalogue_ids(catalogue) -> list[str]:
+    return list(getattr(catalogue, "models", {}) or {})
+
+
+def templates_models(templates: ArrayTree) -> set[str]:
+    return {k.split("/")[1] for k in templates.keys() if k.startswith("models/") and k.endswith("/points")}
+
+
+def emitter_polygon_O(catalogue, model_id: str):
+    models = getattr(catalogue, "models", None) or {}
+    return np.asarray(models[model_id].emitter_corners, float) if model_id in models else None
+
+
+def emitter_area(catalogue, model_id: str) -> float:
+    """Emitter polygon area (m²) of a catalogue model (shoelace, frame O xy)."""
+    c = np.asarray(catalogue.models[model_id].emitter_corners, float)[:, :2]
+    return float(abs(np.dot(c[:, 0], np.roll(c[:, 1], -1)) - np.dot(c[:, 1], np.roll(c[:, 0], -1))) / 2)
+
+
+def identification_score(phi: float, cov: Coverage, how: str) -> float:
+    """The value the blob's model is chosen by (highest wins)."""
+    if how == "phi":
+        return float(phi)
+    if how == "f":
+        return float(cov.f)
+    if how == "phi_f":
+        return float(phi * cov.f)
+    if how == "phi_r":
+        return float(phi * cov.recall)
+    raise ValueError(f"identify_by must be phi | f | phi_f | phi_r, not {how!r}")
 
 
 def elevation_deg(T_C_O: np.ndarray) -> float:
@@ -100,6 +227,26 @@ def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str):
     return None
 
 
+def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient, score_opt: dict) -> dict:
+    """φ of a refined pose, with the projected points kept for the coverage."""
+    _, pts, dirs = views[m](res.T_C_O)
+    uv, th = project_edges(camera, res.T_C_O[:3, :3], res.T_C_O[:3, 3], pts, dirs)
+    s = float(score_points(gradient, uv, th, **score_opt).mean()) if len(pts) else 0.0
+    return {"phi": s, "res": res, "uv": uv, "th": th}
+
+
+def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
+    """Edge coverage and identification score of every refined model of a blob, against
+    the blob's lamp region: the convex hull of every refined model's projection."""
+    allp = np.concatenate([v["uv"] for v in results.values() if len(v["uv"])] or [np.zeros((0, 2))])
+    region = cv2.convexHull(allp.astype(np.float32)).reshape(-1, 2).astype(float) if len(allp) >= 3 else None
+    for v in results.values():
+        cov = (edge_coverage(edges, v["uv"], v["th"], region, float(params.get("coverage_radius_px", 2.0)))
+               if region is not None and len(v["uv"]) else Coverage(0.0, 0.0, 0.0, 0))
+        v["cov"] = cov
+        v["id"] = identification_score(v["phi"], cov, str(params.get("identify_by", "phi_f")))
+
+
 def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame,
                       tensors: ArrayTree, rois: pd.DataFrame, templates: ArrayTree,
                       catalogue=None, *, params: dict) -> dict:
@@ -112,12 +259,17 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
     selection : this frame's ``selection`` table (CONTRACTS §4).
     tensors, rois : this frame's ``tensors`` stage outputs.
     templates : the template DB.
-    catalogue : the lamp catalogue (only model ids are needed; the templates carry geometry).
-    params : ``max_iterations``, ``huber_delta`` (px), ``loss`` (huber | cauchy | soft_l1 …), ``score_threshold``,
+    catalogue : the lamp catalogue (model ids, emitter polygons, body heights).
+    params : ``max_iterations``, ``huber_delta`` (px, the loss's f_scale), ``loss`` (huber |
+        cauchy | arctan | soft_l1), ``score_threshold`` (φ), ``coverage_threshold`` (F),
         ``grad_threshold`` (normalised gradient magnitude, intensity/px in [0, 1] units),
         ``offimage_score``, ``runner_up_margin`` (FDCM cost units, [0, 1]),
+        ``refine_missing_models``, ``identify_by`` (phi | f | phi_f | phi_r),
+        ``coverage_radius_px``, ``coverage_bins``, ``edge_low``/``edge_high`` (Canny, same
+        units as ``grad_threshold``), ``exclude_suspension``, ``exclude_behind_emitter``,
         ``reselect_every`` (iterations), ``max_points``, ``min_depth_m``, ``tensor``
-        (which ROI array: ``dt3_smooth`` or ``dt3``).
+        (which ROI array: ``dt3_smooth`` or ``dt3``). Missing optional keys take the
+        shipped defaults (pipeline.yaml).
 
     Returns
     -------
@@ -130,7 +282,10 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
     if len(sel) == 0:
         return {"detections": empty_detections()}
     gradient = ImageGradient.from_image(frame)
+    edges = EdgeMap.from_image(frame, gradient, float(params.get("edge_low", 0.02)),
+                               float(params.get("edge_high", 0.05)), int(params.get("coverage_bins", 8)))
     views: dict[str, TemplateViews] = {}
+    in_db = templates_models(templates)
     opt = dict(max_iterations=int(params["max_iterations"]),
                huber_delta=float(params["huber_delta"]),
                loss=str(params.get("loss", "huber")),
@@ -153,28 +308,64 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                          "score": 0.0, "iterations": 0, "converged": False, "accepted": False,
                          "reason": "no_tensor", "scores": json.dumps({}),
                          "distance_m": float(np.linalg.norm(T[:3, 3])),
-                         "elevation_deg": elevation_deg(T)})
+                         "elevation_deg": elevation_deg(T), "coverage": 0.0, "id_score": 0.0,
+                         "fit": json.dumps({})})
             continue
-        results = {}
-        for r in todo.itertuples(index=False):
-            m = str(r.model_id)
+        starts = [(str(r.model_id), pose_from_row(r._asdict())) for r in todo.itertuples(index=False)]
+        if params.get("refine_missing_models", True) and catalogue is not None:
+            # models FDCM could not evaluate (candidates kept no hypothesis for them): start
+            # from the chosen model's coarse pose, depth scaled by the emitter size ratio
+            # (the same image polygon is a bigger emitter farther away).
+            T0 = pose_from_row(chosen)
+            a0 = emitter_area(catalogue, str(chosen["model_id"]))
+            have = {m for m, _ in starts} | set(group["model_id"].astype(str))
+            for m in catalogue_ids(catalogue):
+                if m not in have and m in in_db:
+                    T = T0.copy()
+                    T[:3, 3] *= np.sqrt(emitter_area(catalogue, m) / a0) if a0 > 0 else 1.0
+                    starts.append((m, T))
+        for m, _ in starts:
             if m not in views:
-                views[m] = TemplateViews(templates, m)
-            res = refine_pose(tensor, camera, pose_from_row(r._asdict()), views[m], **opt)
-            _, pts, dirs = views[m](res.T_C_O)
-            s = score_pose(gradient, camera, res.T_C_O, pts, dirs, **score_opt)
-            results[m] = (s, res)
-        # Highest score wins; ties (rare) go to the better FDCM rank (dict keeps rank order).
-        best = max(results, key=lambda m: results[m][0])
-        s, res = results[best]
-        accepted = s >= float(params["score_threshold"])
+                views[m] = TemplateViews(
+                    templates, m,
+                    body_z_min(catalogue, m) if params.get("exclude_suspension", True) else -np.inf,
+                    emitter_polygon_O(catalogue, m) if params.get("exclude_behind_emitter", True) else None)
+        # coarse-to-fine over models: with more than ``prune_keep`` models, all get
+        # ``prune_after_iterations`` iterations, then only the best ``prune_keep`` (by the
+        # identification score) get the rest of the budget (0 = no pruning)
+        prune_it = int(params.get("prune_after_iterations", 0))
+        keep = int(params.get("prune_keep", 2))
+        first = dict(opt, max_iterations=prune_it) if 0 < prune_it < opt["max_iterations"] and len(starts) > keep else opt
+        results = {m: self_eval(m, refine_pose(tensor, camera, T_start, views[m], **first), views, camera,
+                                gradient, score_opt) for m, T_start in starts}
+        score_results(results, edges, params)
+        if first is not opt:
+            for m in sorted(results, key=lambda m: -results[m]["id"])[:keep]:
+                r0 = results[m]["res"]
+                r1 = refine_pose(tensor, camera, r0.T_C_O, views[m],
+                                 **dict(opt, max_iterations=max(opt["max_iterations"] - r0.iterations, 1)))
+                r1.iterations += r0.iterations
+                results[m] = self_eval(m, r1, views, camera, gradient, score_opt)
+            score_results(results, edges, params)
+        # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
+        best = max(results, key=lambda m: results[m]["id"])
+        b = results[best]
+        s, res, cov = b["phi"], b["res"], b["cov"]
+        accepted = (s >= float(params["score_threshold"])
+                    and cov.f >= float(params.get("coverage_threshold", 0.0)))
         rows.append({**base, "model_id": best, **pose_to_row(res.T_C_O), "score": float(s),
                      "iterations": int(res.iterations), "converged": bool(res.converged),
                      "accepted": bool(accepted),
                      "reason": "" if accepted else "score_below_threshold",
-                     "scores": json.dumps({m: round(float(v[0]), 6) for m, v in results.items()}),
+                     "scores": json.dumps({m: round(float(v["phi"]), 6) for m, v in results.items()}),
                      "distance_m": float(np.linalg.norm(res.T_C_O[:3, 3])),
-                     "elevation_deg": elevation_deg(res.T_C_O)})
+                     "elevation_deg": elevation_deg(res.T_C_O),
+                     "coverage": float(cov.f), "id_score": float(b["id"]),
+                     "fit": json.dumps({m: {"phi": round(v["phi"], 4), "p": round(v["cov"].precision, 4),
+                                            "r": round(v["cov"].recall, 4), "f": round(v["cov"].f, 4),
+                                            "id": round(v["id"], 4), "it": int(v["res"].iterations),
+                                            "pose": [round(float(x), 5) for x in pose_to_row(v["res"].T_C_O).values()]}
+                                        for m, v in results.items()})})
     df = pd.DataFrame(rows)
     df.insert(0, "det_id", np.arange(len(df), dtype=np.int64))
     df = df[DETECTION_COLUMNS]

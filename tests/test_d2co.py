@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from lampflow import chamfer
 from lampflow.camera import Camera
-from lampflow.d2co import (DistanceTensor, ImageGradient, _project_local, project_edges,
-                           refine_pose, score_points, score_pose)
+from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, _project_local, edge_coverage,
+                           project_edges, refine_pose, score_points, score_pose)
 from lampflow.transforms import make_pose, rotation_angle_deg
 
 CAM = Camera(K=np.array([[620.0, 0, 400], [0, 620.0, 300], [0, 0, 1]]), width=800, height=600,
@@ -184,3 +184,30 @@ def test_score_rules_offimage_and_flat_regions():
     assert s[1] == 0.0  # flat region: no gradient
     assert s[2] == 0.6 and s[3] == 0.6  # off-image
     assert s[4] == pytest.approx(0.0, abs=1e-6)  # orthogonal direction
+
+
+def test_coverage_sees_a_smaller_model_that_fits_inside_the_lamp():
+    """φ cannot tell the true lamp from a smaller model whose outline lies on part of the
+    lamp's edges; the edge coverage's recall (image edges explained) can."""
+    T = true_pose()
+    img = draw_frame(T)
+    grad = ImageGradient.from_image(img)
+    edges = EdgeMap.from_image(img, grad)
+    P, D = lamp_edges()
+    # the "smaller model": only the halves of the true outlines with x > 0 (frame O)
+    half = P[:, 0] > 0
+    uv, th = project_edges(CAM, T[:3, :3], T[:3, 3], P, D)
+    region = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
+    full = edge_coverage(edges, uv, th, region)
+    part = edge_coverage(edges, uv[half], th[half], region)
+    phi_full = score_points(grad, uv, th).mean()
+    phi_part = score_points(grad, uv[half], th[half]).mean()
+    assert abs(phi_full - phi_part) < 0.05            # φ: both fit equally well
+    assert full.precision > 0.95 and part.precision > 0.95
+    assert full.recall > 0.9 and part.recall < 0.7     # the half leaves image edges unexplained
+    assert full.f > part.f + 0.15
+    # a pose 1.5 cm off explains fewer edges in both directions
+    T_off = T.copy()
+    T_off[:3, 3] += [0.015, 0.0, 0.0]
+    uv_o, th_o = project_edges(CAM, T_off[:3, :3], T_off[:3, 3], P, D)
+    assert edge_coverage(edges, uv_o, th_o, region).f < full.f - 0.2

@@ -17,6 +17,7 @@ import os
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -27,7 +28,8 @@ from lampflow.artifacts import ArrayTree  # noqa: E402
 from lampflow.camera import Camera  # noqa: E402
 from lampflow.catalogue import load_catalogue  # noqa: E402
 from lampflow.d2co import ImageGradient, score_pose  # noqa: E402
-from lampflow.stages.refinement import DETECTION_COLUMNS, refine_detections  # noqa: E402
+from lampflow.stages.refinement import (DETECTION_COLUMNS, TemplateViews, body_z_min,  # noqa: E402
+                                       refine_detections)
 from lampflow.stages.templates import (DEFAULT_PARAMS, model_templates,  # noqa: E402
                                        render_camera_for)
 from lampflow.templatedb import camera_dir_O, nearest_views, view_slice  # noqa: E402
@@ -35,9 +37,8 @@ from lampflow.transforms import invert, make_pose, pose_from_row, pose_to_row, r
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CAM = Camera(K=np.array([[700.0, 0, 400], [0, 700.0, 300], [0, 0, 1]]), width=800, height=600)
-PARAMS = {"max_iterations": 50, "huber_delta": 1.0, "loss": "huber", "score_threshold": 0.6,
-          "grad_threshold": 0.02, "offimage_score": 0.6, "runner_up_margin": 0.05,
-          "reselect_every": 10, "max_points": 300, "min_depth_m": 0.1, "tensor": "dt3_smooth"}
+with open(os.path.join(ROOT, "pipeline.yaml")) as fh:
+    PARAMS = yaml.safe_load(fh)["stages"]["refinement"]["params"]  # the shipped defaults
 MODELS = ("model_1", "model_4")
 
 
@@ -174,8 +175,10 @@ def test_refinement_converges_back_and_identifies(catalogue, db, model_id, yaw, 
     err0_px = np.linalg.norm(CAM.project(T0, V) - CAM.project(T, V), axis=1).mean()
     assert err_px < 2.0 and err_px < err0_px, (err_px, err0_px, e_t, e_r)
     assert e_t < 0.03, e_t
-    # roll about the long axis of a 1.3 m × 0.2 m lamp is weakly observable at 3 m
-    assert e_r < 2.5, e_r
+    # roll about the long axis of a 1.3 m × 0.2 m lamp is weakly observable at 3 m; the
+    # suspension wires (drawn here, ≤ 1 px and often invisible in survey frames) are not
+    # used (exclude_suspension), which costs this case ~0.3° of roll
+    assert e_r < 3.0, e_r
     assert 0 < d["iterations"] <= PARAMS["max_iterations"] * len(MODELS)
     assert d["distance_m"] == pytest.approx(np.linalg.norm(t), abs=0.03)
     assert d["elevation_deg"] == pytest.approx(90 - np.degrees(np.arccos(abs(camera_dir_O(T)[2]))), abs=3.0)
@@ -199,7 +202,9 @@ def test_true_pose_scores_above_wrong_models_best_pose(catalogue, db):
     wrong = selection[selection["model_id"] != model_id].copy()
     wrong[["tx", "ty", "tz", "qx", "qy", "qz", "qw"]] = list(pose_to_row(T).values())
     wrong["rank"], wrong["chosen"] = 0, True
-    det = refine_detections(img, CAM, wrong, tensors, rois, db, catalogue, params=PARAMS)["detections"]
+    det = refine_detections(img, CAM, wrong, tensors, rois, db, catalogue,
+                            params={**PARAMS, "refine_missing_models": False})["detections"]
+    assert det["model_id"].iloc[0] != model_id
     assert s_true > 0.6
     assert s_true > det["score"].iloc[0] + 0.05
 
@@ -209,3 +214,43 @@ def test_empty_selection_gives_empty_typed_table(catalogue, db):
                             pd.DataFrame(), db, catalogue, params=PARAMS)["detections"]
     assert list(out.columns) == DETECTION_COLUMNS and len(out) == 0
     assert out["accepted"].dtype == bool
+
+
+def test_model_missing_from_selection_is_refined_and_identified(catalogue, db):
+    """FDCM had no hypothesis for the true model (candidates dropped it): refinement starts
+    it from the other model's pose and still identifies the lamp."""
+    model_id, yaw, tilt, t, seed = CASES[1]          # a model_4 lamp
+    T = lamp_pose(yaw, tilt, t)
+    rng = np.random.default_rng(7)
+    img, tensors, rois, selection = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+    only_other = selection[selection["model_id"] != model_id].assign(rank=0, chosen=True)
+    det = refine_detections(img, CAM, only_other, tensors, rois, db, catalogue, params=PARAMS)["detections"]
+    d = det.iloc[0]
+    fit = json.loads(d["fit"])
+    assert set(fit) == set(MODELS)
+    assert d["model_id"] == model_id
+    assert fit[model_id]["id"] > max(v["id"] for m, v in fit.items() if m != model_id)
+    assert d["fdcm_model_id"] != model_id
+
+
+def test_suspension_and_points_behind_the_emitter_are_not_used(catalogue, db):
+    T = lamp_pose(*CASES[1][1:4])
+    for m in MODELS:
+        model = catalogue.models[m]
+        z_min = body_z_min(catalogue, m)
+        assert z_min == pytest.approx(-(model.meta["dimensions_m"][2] + 0.004))
+        _, P_all, _ = TemplateViews(db, m)(T)
+        _, P, _ = TemplateViews(db, m, z_min, model.emitter_corners)(T)
+        assert (P_all[:, 2] < z_min).sum() > 100       # the wires are in the template ...
+        assert (P[:, 2] >= z_min).all()                # ... and not used
+        e = np.abs(np.asarray(model.emitter_corners))[:, :2].max(0)
+        inner = (np.abs(P_all[:, 0]) < e[0] - 0.01) & (np.abs(P_all[:, 1]) < e[1] - 0.01) & (P_all[:, 2] < 1e-3)
+        inner_kept = (np.abs(P[:, 0]) < e[0] - 0.01) & (np.abs(P[:, 1]) < e[1] - 0.01) & (P[:, 2] < 1e-3)
+        if m == "model_4":
+            assert inner.sum() > 1000                  # louvres through the opening ...
+        assert inner_kept.sum() <= 0.02 * inner.sum()  # ... are hidden by the lit emitter
+        # the emitter's rim (its outline) stays
+        on_x = (np.abs(np.abs(P[:, 0]) - e[0]) < 0.002) & (np.abs(P[:, 1]) <= e[1] + 0.002)
+        on_y = (np.abs(np.abs(P[:, 1]) - e[1]) < 0.002) & (np.abs(P[:, 0]) <= e[0] + 0.002)
+        rim = (on_x | on_y) & (np.abs(P[:, 2]) < 1e-3)
+        assert rim.sum() > 50
