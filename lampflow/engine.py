@@ -654,7 +654,7 @@ def execute(plan: Plan, *, scheduler: str = "sync", workers: int = 1, force: set
     try:
         with Progress(plan, todo, enabled=progress) as bar:
             if graph:
-                _run_graph(graph, scheduler, workers, bar)
+                _run_graph(graph, scheduler, workers, bar, plan, plan_file)
     finally:
         if plan_file is not None:
             plan_file.unlink(missing_ok=True)
@@ -662,7 +662,30 @@ def execute(plan: Plan, *, scheduler: str = "sync", workers: int = 1, force: set
             "cleaned_leftovers": cleaned}
 
 
-def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress) -> None:
+def _unreadable(paths: list[str]) -> list[str]:
+    """Those of ``paths`` this process cannot read (run on every worker of a cluster)."""
+    return [p for p in paths if not os.access(p, os.R_OK)]
+
+
+def _check_workers_see(client, plan: Plan, plan_file: Path | None) -> None:
+    """Fail before any task runs when a worker cannot read the cache or the survey's inputs.
+
+    Workers of an existing cluster read the saved plan and the inputs, and write entries,
+    at the client's paths: without this check a wrongly mounted cache surfaces as a
+    FileNotFoundError deep inside a task.
+    """
+    paths = [str(p) for p in (plan_file, plan.ctx.survey_path) if p]
+    paths += [str(p) for p in plan.ctx.source_paths.values() if p]
+    for worker, missing in client.run(_unreadable, paths).items():
+        if missing:
+            where = "cache" if plan_file is not None and str(plan_file) in missing else "survey inputs"
+            raise InputError(plan.ctx.survey_path or plan.ctx.cache_root, "cache" if where == "cache" else "frames",
+                             f"dask worker {worker} cannot read {missing[0]}: the cache and the survey files must be "
+                             "on storage every worker sees at the same path (README: Running on a cluster)")
+
+
+def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: Plan | None = None,
+               plan_file: Path | None = None) -> None:
     keys = list(graph)
     if scheduler in ("sync", "threads", "processes"):
         import dask
@@ -696,6 +719,8 @@ def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress) -> None
     else:
         client = Client(scheduler, timeout="30s")
     try:
+        if plan is not None and cluster is None:
+            _check_workers_see(client, plan, plan_file)
         futures = client.get(graph, keys, sync=False)
         by_future = dict(zip(futures, keys))
         for fut in as_completed(futures):

@@ -175,6 +175,18 @@ def test_schedulers_give_identical_artifacts(tmp_path):
             if name == "address":   # the work really ran on the external workers
                 pids = {m["pid"] for m in entries(s.parent / "cache").values()}
                 assert pids and os.getpid() not in pids
+        # a cache the workers do not see (not on shared storage) is an input error before any task runs
+        from distributed import Client
+        from lampflow.engine import _check_workers_see, build_plan
+        from lampflow.errors import InputError
+        from lampflow.pipeline import load_pipeline
+        from lampflow.survey import load_survey
+        s = make_tiny_survey(tmp_path / "unshared")
+        plan = build_plan(TOY_PIPELINE, load_survey(s, load_pipeline(TOY_PIPELINE)), s.parent / "cache")
+        with Client(f"tcp://127.0.0.1:{port}", timeout="30s") as client:
+            _check_workers_see(client, plan, None)                      # everything readable: no error
+            with pytest.raises(InputError, match="cannot read .*not-mounted.*every worker sees"):
+                _check_workers_see(client, plan, tmp_path / "not-mounted" / "plan.pickle")
     finally:
         worker.terminate()
         sched.terminate()
