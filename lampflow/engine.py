@@ -705,7 +705,10 @@ def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: P
                 with concurrent.futures.ProcessPoolExecutor(
                         max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                     kwargs["pool"] = pool
-                    get(graph, keys, **kwargs)
+                    # chunksize 1: dask's default (6) hands up to 6 ready tasks to one process as
+                    # one chunk, so a graph of few, long batch tasks ran on one worker (measured:
+                    # benchmarks/end_to_end.py, 2 workers 0.86x one before this)
+                    get(graph, keys, chunksize=1, **kwargs)
             return
         with _Cb():
             get(graph, keys, **kwargs)

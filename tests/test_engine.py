@@ -198,6 +198,18 @@ def test_schedulers_give_identical_artifacts(tmp_path):
         assert got == ref, name
 
 
+def test_processes_scheduler_runs_batches_on_every_worker(tmp_path):
+    # 5 batches of 8 frames, 0.04 s per frame: with 2 worker processes both must take batches
+    # (dask's default chunksize once handed every ready batch to one process)
+    s = make_tiny_survey(tmp_path / "p", extra="params: {brightness: {sleep_s: 0.04}}\n")
+    lampflow("run", s, "--scheduler", "processes", "--workers", "2", timeout=240)
+    meta = entries(s.parent / "cache")
+    starts = sorted((m["started"], m["started"] + m["seconds"], m["pid"])
+                    for (stage, _), m in meta.items() if stage == "brightness")
+    assert len(starts) == 5 and len({pid for *_, pid in starts}) == 2
+    assert any(a[1] > b[0] for a, b in zip(starts, starts[1:]))     # two batches overlapped in time
+
+
 def test_two_concurrent_runs_share_one_cache(tmp_path):
     s = make_tiny_survey(tmp_path / "c", extra="params: {brightness: {sleep_s: 0.03}}\n")
     log = tmp_path / "computed.log"
