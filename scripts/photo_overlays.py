@@ -39,6 +39,7 @@ from lampflow.camera import Camera  # noqa: E402
 from lampflow.catalogue import Catalogue, LampModel, load_catalogue, make_emitter  # noqa: E402
 from lampflow.stages.candidates import DEFAULT_PARAMS, detect_candidates  # noqa: E402
 from lampflow.transforms import pose_from_row  # noqa: E402
+from lampflow.shared import shared_dir  # noqa: E402
 
 
 def photo_camera(width: int, height: int) -> Camera:
@@ -97,7 +98,7 @@ def draw_overlay(gray: np.ndarray, cands: pd.DataFrame, catalogue: Catalogue, ca
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out_dir", type=Path)
-    ap.add_argument("--photos", type=Path, default=ROOT.parent / "shared" / "photos")
+    ap.add_argument("--photos", type=Path, default=shared_dir() / "photos")
     ap.add_argument("--catalogue", type=Path, default=ROOT / "catalogue" / "lamps.yaml")
     ap.add_argument("--models", default="model_1", help="comma-separated catalogue ids ('all' for every model)")
     ap.add_argument("--scale", type=float, default=0.5, help="overlay size relative to the photo")

@@ -10,9 +10,10 @@ import pytest
 
 from lampflow.camera import Camera, write_camera_yaml
 from lampflow.poses import write_tum
+from lampflow.shared import shared_dir
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED = ROOT.parent / "shared"
+SHARED = shared_dir()
 TOY_PIPELINE = Path(__file__).resolve().parent / "engine_fixture" / "pipeline.yaml"
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

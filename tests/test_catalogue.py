@@ -11,10 +11,11 @@ import trimesh
 
 from lampflow.catalogue import load_catalogue, load_l3d, make_emitter, polygon_symmetries
 from lampflow.errors import InputError
+from lampflow.shared import shared_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "catalogue" / "lamps.yaml"
-L3D = ROOT.parent / "shared" / "luminaires"
+L3D = shared_dir() / "luminaires"
 PENDANT = L3D / "l3d_example_004_linear_pendant_direct_indirect"
 DOWNLIGHT = L3D / "l3d_example_003_round_downlight"
 

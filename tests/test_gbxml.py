@@ -10,8 +10,9 @@ from shapely.geometry import Point, Polygon
 
 from lampflow import gbxml as G
 from lampflow.errors import InputError
+from lampflow.shared import shared_dir
 
-SHARED = Path(__file__).resolve().parent.parent.parent / "shared"
+SHARED = shared_dir()
 SAMPLES = sorted((SHARED / "gbxml" / "samples").glob("*.xml"))
 XSD = SHARED / "gbxml" / "schema" / "GreenBuildingXML_Ver7.03.xsd"
 NREL = SHARED / "gbxml" / "samples" / "nrel_RegressionTesting_Office_Revit2025_v703.xml"

@@ -21,8 +21,9 @@ from lampflow.synth.gbxml_io import write_gbxml
 from lampflow.synth.scenes import SCENE_BUILDERS
 from lampflow.synth.survey import DEFAULT_CATALOGUE
 from lampflow.transforms import invert, pose_from_tq, rotation_angle_deg
+from lampflow.shared import shared_dir
 
-XSD = Path(__file__).resolve().parents[2] / "shared" / "gbxml" / "schema" / "GreenBuildingXML_Ver7.03.xsd"
+XSD = shared_dir() / "gbxml" / "schema" / "GreenBuildingXML_Ver7.03.xsd"
 N_FRAMES = 16
 
 

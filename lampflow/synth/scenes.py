@@ -22,9 +22,13 @@ from typing import Callable
 
 import numpy as np
 
-#: gbXML sample the ``office`` scene is built on (shared read-only data).
-OFFICE_GBXML = Path(__file__).resolve().parents[2].parent / "shared" / "gbxml" / "samples" / \
-    "gbxmlorg_WholeBuildingTestCase1_OpenStudio_v601.xml"
+#: gbXML sample the ``office`` scene is built on (shared read-only data, see lampflow.shared).
+OFFICE_GBXML_NAME = "gbxmlorg_WholeBuildingTestCase1_OpenStudio_v601.xml"
+
+
+def office_gbxml() -> Path:
+    from ..shared import shared_dir
+    return shared_dir() / "gbxml" / "samples" / OFFICE_GBXML_NAME
 
 
 @dataclass
@@ -357,7 +361,7 @@ def scene_office(rng) -> SceneSpec:
     """
     from .gbxml_io import read_spaces
 
-    spaces = [s for s in read_spaces(OFFICE_GBXML.read_bytes()) if abs(s["z0"]) < 1e-6]
+    spaces = [s for s in read_spaces(office_gbxml().read_bytes()) if abs(s["z0"]) < 1e-6]
     rooms = []
     edges_all = []
     for s in spaces:
@@ -400,7 +404,7 @@ def scene_office(rng) -> SceneSpec:
     route = [(6.0, 6.0, 0.0), (30.0, 5.5, 2.0), (30.0, 14.0, 0.0), (12.0, 14.0, 1.5), (12.0, 26.0, 0.0),
              (40.0, 26.0, 0.0)]
     return SceneSpec("office", rooms, lamps, props, glossy, route, default_frames=900,
-                     building_gbxml=OFFICE_GBXML, building_name="WholeBuildingTestCase1 storey 1")
+                     building_gbxml=office_gbxml(), building_name="WholeBuildingTestCase1 storey 1")
 
 
 #: Scene name → builder ``rng -> SceneSpec``.
