@@ -309,3 +309,18 @@ def test_db_is_rebuilt_only_when_catalogue_mesh_or_parameter_changes(tmp_path):
     assert _templates_key(tmp_path, "g") != base                       # a parameter
     survey.write_text(survey.read_text().replace("view_step_deg: 20.0", "view_step_deg: 15.0"))
     assert _templates_key(tmp_path, "h") == base                       # the default, spelled out
+
+
+def test_db_zarr_round_trip_preserves_every_array_and_attribute(db, tmp_path):
+    from lampflow.artifacts import to_jsonable
+    from lampflow.cache import read_zarr, write_zarr
+    _, _, tree = db
+    write_zarr(tmp_path / "db.zarr", tree)
+    back = read_zarr(tmp_path / "db.zarr")
+    assert sorted(back) == sorted(tree) and len(tree) > 20
+    for k in tree:
+        a, b = np.asarray(tree[k]), back[k]
+        assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(b, a), k
+    assert sorted(back.attrs) == sorted(tree.attrs)
+    for k in tree.attrs:
+        assert back.attrs[k] == to_jsonable(tree.attrs[k]), k
