@@ -232,8 +232,12 @@ def output_path(d: Path, name: str, fmt: str) -> Path:
     return d / (name if fmt == "files" else f"{name}.{fmt}")
 
 
-def write_zarr(path: Path, tree: ArrayTree) -> None:
+def write_zarr(path: Path, tree: ArrayTree, group: str = "") -> None:
     """ArrayTree → zarr v3 group (zstd-compressed; one chunk per array up to 64 MiB).
+
+    With ``group`` the tree is written under that path of an existing zarr group at
+    ``path`` (created by an earlier call) — per-frame stages append one frame's group at a
+    time, so a batch's arrays never need to be in memory together.
 
     Arrays are created concurrently through zarr's async API: per-array metadata
     I/O dominates for the many small arrays of per-frame batches (measured 2×
@@ -241,10 +245,10 @@ def write_zarr(path: Path, tree: ArrayTree) -> None:
     """
     import asyncio
 
-    asyncio.run(_write_zarr_async(path, tree))
+    asyncio.run(_write_zarr_async(path, tree, group.strip("/")))
 
 
-async def _write_zarr_async(path: Path, tree: ArrayTree) -> None:
+async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "") -> None:
     import asyncio
 
     import zarr.api.asynchronous as za
@@ -252,12 +256,16 @@ async def _write_zarr_async(path: Path, tree: ArrayTree) -> None:
     from zarr.storage import LocalStore
 
     store = LocalStore(str(path))
-    root = await za.open_group(store=store, mode="w", zarr_format=3)
+    at = (lambda k: f"{prefix}/{k}" if k else prefix) if prefix else (lambda k: k)
+    if prefix:
+        root = await za.open_group(store=store, path=prefix, mode="w", zarr_format=3)
+    else:
+        root = await za.open_group(store=store, mode="w", zarr_format=3)
     if tree.attrs.get(""):
         await root.update_attributes(to_jsonable(tree.attrs[""]))
 
     async def group(gpath):
-        g = await za.open_group(store=store, path=gpath, mode="a", zarr_format=3)
+        g = await za.open_group(store=store, path=at(gpath), mode="a", zarr_format=3)
         if tree.attrs.get(gpath):
             await g.update_attributes(to_jsonable(tree.attrs[gpath]))
 
@@ -269,7 +277,7 @@ async def _write_zarr_async(path: Path, tree: ArrayTree) -> None:
         row_bytes = max(1, arr.nbytes // max(1, arr.shape[0] if arr.ndim else 1))
         chunk0 = max(1, min(arr.shape[0] if arr.ndim else 1, (64 << 20) // row_bytes))
         chunks = ((max(1, chunk0),) + tuple(max(1, d) for d in arr.shape[1:])) if arr.ndim else ()
-        a = await za.create_array(store=store, name=k, shape=arr.shape, dtype=arr.dtype, chunks=chunks if arr.ndim else "auto",
+        a = await za.create_array(store=store, name=at(k), shape=arr.shape, dtype=arr.dtype, chunks=chunks if arr.ndim else "auto",
                                   compressors=ZstdCodec(level=3), fill_value=0)
         if arr.size:
             await a.setitem(Ellipsis, arr)
@@ -278,23 +286,38 @@ async def _write_zarr_async(path: Path, tree: ArrayTree) -> None:
     await asyncio.gather(*(array(k) for k in sorted(tree)))
 
 
-def read_zarr(path: Path) -> ArrayTree:
+def read_zarr(path: Path, group: str = "") -> ArrayTree:
+    """zarr v3 group → ArrayTree; with ``group`` only that sub-group, its paths made relative
+    (an absent sub-group reads as an empty tree, as :meth:`ArrayTree.subtree` gives)."""
     import zarr
     from zarr.storage import LocalStore
 
     root = zarr.open_group(store=LocalStore(str(path), read_only=True), mode="r")
+    group = group.strip("/")
+    if group:
+        try:
+            root = root[group]
+        except KeyError:
+            return ArrayTree()
     tree = ArrayTree(attrs={"": dict(root.attrs)})
-
-    def walk(group, prefix):
-        for name, member in sorted(group.members(), key=lambda kv: kv[0]):
-            p = f"{prefix}{name}"
-            if isinstance(member, zarr.Group):
-                if member.attrs:
-                    tree.attrs[p] = dict(member.attrs)
-                walk(member, p + "/")
-            else:
-                tree[p] = np.asarray(member[...]).reshape(member.shape)
-    walk(root, "")
+    # an explicit stack, not a recursive closure: that closure would hold ``tree`` in a
+    # reference cycle, freed only by the cyclic GC — measured: a per-frame reader kept
+    # every frame's arrays of a batch alive (tests/test_engine.py, streamed zarr)
+    stack = [("", iter(sorted(root.members(), key=lambda kv: kv[0])))]   # depth first, by name
+    while stack:
+        prefix, members = stack[-1]
+        item = next(members, None)
+        if item is None:
+            stack.pop()
+            continue
+        name, member = item
+        p = f"{prefix}{name}"
+        if isinstance(member, zarr.Group):
+            if member.attrs:
+                tree.attrs[p] = dict(member.attrs)
+            stack.append((p + "/", iter(sorted(member.members(), key=lambda kv: kv[0]))))
+        else:
+            tree[p] = np.asarray(member[...]).reshape(member.shape)
     return tree
 
 

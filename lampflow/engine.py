@@ -35,7 +35,8 @@ import pandas as pd
 
 from . import __version__
 from .artifacts import ArrayTree
-from .cache import Cache, canonical_json, dataframe_bytes, digest_json, output_path, read_output, write_output
+from .cache import (Cache, canonical_json, dataframe_bytes, digest_json, output_path, read_output, read_zarr,
+                    write_output, write_zarr)
 from .camera import Camera, read_camera_yaml
 from .errors import InputError, PipelineError
 from .frames import FrameSource, open_frame_source
@@ -288,7 +289,12 @@ class _PeakRSS:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join()
+        self.peak_now()
+
+    def peak_now(self) -> int:
+        """The peak so far, including the RSS at this moment."""
         self.peak = max(self.peak, self._proc.memory_info().rss)
+        return self.peak
 
 
 def _versions() -> dict[str, str]:
@@ -417,21 +423,21 @@ def run_task(ctx: Context, task: Task) -> str:
             return task.key
         t0 = time.perf_counter()
         started = time.time()
-        with _PeakRSS() as rss:
+        with cache.writer(task.stage, task.key) as d, _PeakRSS() as rss:
             if task.stage == FRAMES:
                 outputs, formats, extra = _compute_frames(ctx, task)
             else:
-                outputs, formats, extra = _compute_stage(ctx, task)
-        seconds = time.perf_counter() - t0
-        meta = {"key": task.key, "stage": task.stage, "batch": task.batch,
-                "frames": [task.frame_ids[0], task.frame_ids[-1], len(task.frame_ids)] if task.frame_ids else None,
-                "inputs": task.inputs, "params": stage_params(_pipeline(ctx.pipeline_path), ctx.params, task.stage)
-                if task.stage != FRAMES else {},
-                "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak, "rss_start_bytes": rss.start,
-                "host": socket.gethostname(), "pid": os.getpid(), "versions": _versions(), **extra}
-        with cache.writer(task.stage, task.key) as d:
+                outputs, formats, extra = _compute_stage(ctx, task, d)
             for name, value in outputs.items():
                 write_output(d, name, formats[name], value)
+            seconds = time.perf_counter() - t0   # computing and writing the outputs
+            meta = {"key": task.key, "stage": task.stage, "batch": task.batch,
+                    "frames": [task.frame_ids[0], task.frame_ids[-1], len(task.frame_ids)] if task.frame_ids else None,
+                    "inputs": task.inputs, "params": stage_params(_pipeline(ctx.pipeline_path), ctx.params, task.stage)
+                    if task.stage != FRAMES else {},
+                    "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak_now(),
+                    "rss_start_bytes": rss.start, "host": socket.gethostname(), "pid": os.getpid(),
+                    "versions": _versions(), **extra}
             cache.commit(d, task.stage, task.key, meta)
     _drop_used_inputs(ctx, task, cache)
     return task.key
@@ -470,7 +476,21 @@ def _check_outputs(stage: StageSpec, result) -> dict:
     return result
 
 
-def _compute_stage(ctx: Context, task: Task):
+class _FrameGroups:
+    """A per-frame stage's zarr output read one frame group at a time: a batch's tensors
+    are then never all in memory (measured: the whole-batch read held 4–6 GB per worker on
+    lab frames)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def frame(self, fid: int) -> ArrayTree:
+        return read_zarr(self.path, f"frame_{fid}")
+
+
+def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
+    """Run a stage on its inputs. Per-frame stages write each frame's zarr outputs into
+    ``out_dir`` as soon as the frame is done; the other outputs are returned to be written."""
     pipeline = _pipeline(ctx.pipeline_path)
     stage = pipeline.stages[task.stage]
     fn = stage.load_function()
@@ -483,6 +503,8 @@ def _compute_stage(ctx: Context, task: Task):
             parts = [_load_entry_output(cache, up, k, ref.output) for k in ctx.batch_keys[ref.name]]
             return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"frame_id": []})
         if up.per_frame:
+            if stage.per_frame and up.outputs[ref.output] == "zarr":
+                return _FrameGroups(output_path(cache.entry_dir(up.name, key), ref.output, "zarr"))
             return _load_entry_output(cache, up, key, ref.output)
         return _memo(f"entry:{ref.name}:{key}:{ref.output}", lambda: _load_entry_output(cache, up, key, ref.output))
 
@@ -509,7 +531,10 @@ def _compute_stage(ctx: Context, task: Task):
         v = whole[n]
         grouped[n] = ({fid: g.drop(columns="frame_id").reset_index(drop=True) for fid, g in v.groupby("frame_id")}
                       if isinstance(v, pd.DataFrame) else v)
-    collected: dict[str, list] = {o: [] for o in stage.outputs}
+    streamed = {o: output_path(out_dir, o, fmt) for o, fmt in stage.outputs.items() if fmt == "zarr"}
+    for path in streamed.values():
+        write_zarr(path, ArrayTree())        # the group exists even when no frame gives arrays
+    collected: dict[str, list] = {o: [] for o in stage.outputs if o not in streamed}
     frame_seconds = {}
     for fid in ok:
         kwargs = {}
@@ -520,7 +545,9 @@ def _compute_stage(ctx: Context, task: Task):
                 kwargs[iname] = images[fid]
             elif iname in per_frame_inputs:
                 v = grouped[iname]
-                if isinstance(v, ArrayTree):      # (an ArrayTree is a dict too: test it first)
+                if isinstance(v, _FrameGroups):
+                    kwargs[iname] = v.frame(fid)
+                elif isinstance(v, ArrayTree):      # (an ArrayTree is a dict too: test it first)
                     kwargs[iname] = v.subtree(f"frame_{fid}")
                 else:
                     empty = whole[iname].drop(columns="frame_id").iloc[0:0]
@@ -532,30 +559,23 @@ def _compute_stage(ctx: Context, task: Task):
             result = _check_outputs(stage, fn(**kwargs, params=params))
             frame_seconds[int(fid)] = time.perf_counter() - t0
             for o, v in result.items():
-                collected[o].append((fid, v))
+                if o in streamed:
+                    if not isinstance(v, ArrayTree):
+                        raise PipelineError(f"stage '{stage.name}': output '{o}' must be an ArrayTree")
+                    write_zarr(streamed[o], v, group=f"frame_{fid}")
+                else:
+                    collected[o].append((fid, v))
     outputs = {}
-    for o, fmt in stage.outputs.items():
-        if fmt == "parquet":
-            parts = []
-            for fid, df in collected[o]:
-                if not isinstance(df, pd.DataFrame):
-                    raise PipelineError(f"stage '{stage.name}': output '{o}' must be a DataFrame")
-                df = df.copy()
-                df.insert(0, "frame_id", np.int64(fid))
-                parts.append(df)
-            outputs[o] = (pd.concat(parts, ignore_index=True) if parts
-                          else pd.DataFrame({"frame_id": np.array([], np.int64)}))
-        else:
-            tree = ArrayTree()
-            for fid, sub in collected[o]:
-                if not isinstance(sub, ArrayTree):
-                    raise PipelineError(f"stage '{stage.name}': output '{o}' must be an ArrayTree")
-                for k, arr in sub.items():
-                    tree[f"frame_{fid}/{k}"] = arr
-                for k, a in sub.attrs.items():
-                    tree.attrs[f"frame_{fid}" + (f"/{k}" if k else "")] = a
-                tree.group_attrs(f"frame_{fid}")
-            outputs[o] = tree
+    for o in collected:      # parquet (pipeline.py allows only parquet and zarr per frame)
+        parts = []
+        for fid, df in collected[o]:
+            if not isinstance(df, pd.DataFrame):
+                raise PipelineError(f"stage '{stage.name}': output '{o}' must be a DataFrame")
+            df = df.copy()
+            df.insert(0, "frame_id", np.int64(fid))
+            parts.append(df)
+        outputs[o] = (pd.concat(parts, ignore_index=True) if parts
+                      else pd.DataFrame({"frame_id": np.array([], np.int64)}))
     return outputs, stage.outputs, {"frame_seconds": frame_seconds, "n_frames": len(frame_seconds)}
 
 

@@ -243,3 +243,25 @@ def test_drop_after_use_removes_entries_and_rerun_computes_nothing(tmp_path):
     new = {k for k in forced if k not in first or forced[k] != first[k]}
     # recomputing histogram needs brightness again (then dropped again)
     assert {st for st, _ in new} == {"histogram"} and not any(st == "brightness" for st, _ in forced)
+
+
+def test_per_frame_zarr_is_streamed_one_frame_at_a_time(tmp_path):
+    """A batch's zarr arrays are written and read one frame at a time: a task's memory
+    grows by about one frame's arrays, not the batch's (8 frames × 48 MiB here)."""
+    from lampflow.cache import read_output
+
+    mb, batch = 48, 8
+    s = make_tiny_survey(tmp_path / "m", n_frames=16, batch_size=batch, extra=f"params: {{ballast: {{mb: {mb}}}}}\n")
+    pipeline = TOY_PIPELINE.with_name("pipeline_memory.yaml")
+    lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
+    recs = entries(s.parent / "cache")
+    for stage in ("ballast", "reader"):
+        growth = [m["peak_rss_bytes"] - m["rss_start_bytes"] for (st, _), m in recs.items() if st == stage]
+        assert len(growth) == 2
+        # the whole batch would be 8 × 48 MiB = 384 MiB
+        assert max(growth) < 3 * mb * (1 << 20), (stage, [g / (1 << 20) for g in growth])
+    sums = [read_output(d, "sums", "parquet") for st, _, d in Cache(s.parent / "cache").entries("reader")]
+    for df in sums:
+        assert len(df) == batch
+        assert (df.level == df.stored_level).all() and (df.first == df.level).all()
+        assert (df.n == mb * (1 << 20) // 8).all()
