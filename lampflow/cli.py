@@ -146,7 +146,8 @@ def cmd_status(args) -> int:
     for col in ("stage", "done", "expected", "size"):
         table.add_column(col, justify="right" if col != "stage" else "left")
     for s, v in st["stages"].items():
-        table.add_row(s, str(v["done"]), str(v["expected"]), f"{v['bytes'] / 1e6:.2f} MB")
+        done = f"{v['done']}" + (f" (+{v['dropped']} used, dropped)" if v.get("dropped") else "")
+        table.add_row(s, done, str(v["expected"]), f"{v['bytes'] / 1e6:.2f} MB")
     con = Console()
     con.print(table)
     fr = st.get("frames") or {}

@@ -825,7 +825,11 @@ def status(plan: Plan) -> dict:
         size = 0
         for t in done:
             size += sum(p.stat().st_size for p in cache.entry_dir(s, t.key).rglob("*") if p.is_file())
-        out["stages"][s] = {"done": len(done), "expected": len(ts), "bytes": size}
+        # entries of drop_after_use stages removed once every reader committed: used, not pending
+        dropped = [t for t in ts if s in plan.ctx.drop_after_use and not cache.has(s, t.key)
+                   and plan.ctx.dependants.get(t.id)
+                   and all(cache.has(plan.tasks[r].stage, plan.tasks[r].key) for r in plan.ctx.dependants[t.id])]
+        out["stages"][s] = {"done": len(done), "dropped": len(dropped), "expected": len(ts), "bytes": size}
     if plan.ctx.frame_table is not None:
         idx = frame_index(plan.ctx)
         checked = set()

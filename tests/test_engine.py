@@ -236,6 +236,9 @@ def test_drop_after_use_removes_entries_and_rerun_computes_nothing(tmp_path):
     first = run_ids(cache)
     assert not any(st == "brightness" for st, _ in first)       # dropped once histogram and summary committed
     assert sum(1 for st, _ in first if st == "histogram") == 5
+    st = json.loads(lampflow("status", s, "--json").stdout)["stages"]
+    assert st["brightness"]["done"] == 0 and st["brightness"]["dropped"] == st["brightness"]["expected"] == 5
+    assert st["histogram"]["done"] == 5 and st["histogram"]["dropped"] == 0
     lampflow("run", s, "--scheduler", "sync")
     assert run_ids(cache) == first                              # not recomputed: nothing missing needs it
     lampflow("run", s, "--scheduler", "sync", "--force", "histogram")
