@@ -48,6 +48,7 @@ from .survey import Survey, load_survey
 ENGINE_FORMAT = 1
 FRAMES = "frames"              # the engine's own per-batch frame-check entries
 FRAME_SAMPLES_COUNT = 6
+POSE_COLUMNS = ["frame_id", "t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]   # source frame_poses
 
 
 def project_root() -> Path:
@@ -222,6 +223,9 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
             for iname, ref in st.inputs.items():
                 if ref.kind == "source":
                     inputs[iname] = digests[ref.name]
+                    if ref.name == "frame_poses" and b is not None:   # a batch reads its frames' poses only
+                        rows = frame_table.loc[frame_table.frame_id.isin(batches[b]), POSE_COLUMNS]
+                        inputs[iname] = digest_json(rows.to_numpy().tolist())
                     if ref.name in ("frame_index", "frame_samples"):
                         deps.extend(f"{FRAMES}:{i}" for i in range(len(batches)))
                     continue
@@ -314,7 +318,7 @@ def _source_value(ctx: Context, pipeline: Pipeline, name: str):
         return ctx.T_D_C.copy()
     if name == "frame_poses":
         ft = ctx.frame_table
-        return ft.loc[ft.pose_ok, ["frame_id", "t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]].reset_index(drop=True)
+        return ft.loc[ft.pose_ok, POSE_COLUMNS].reset_index(drop=True)
     if name == "frame_index":
         return _memo(f"frame_index:{digest}", lambda: frame_index(ctx))
     if name == "frame_samples":
@@ -524,8 +528,10 @@ def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
     ok = checks.loc[checks.reason == "", "frame_id"].to_list()
     images = _decode_batch(ctx, task.frame_ids) if any(r.kind == "source" and r.name == "frame"
                                                         for r in stage.inputs.values()) else {}
+    # per-frame stage outputs, and the frame_poses source: each frame gets its own rows
     per_frame_inputs = {n for n, r in stage.inputs.items()
-                        if r.kind == "stage" and pipeline.stages[r.name].per_frame}
+                        if (r.kind == "stage" and pipeline.stages[r.name].per_frame)
+                        or (r.kind == "source" and r.name == "frame_poses")}
     grouped = {}
     for n in per_frame_inputs:
         v = whole[n]

@@ -268,3 +268,36 @@ def test_per_frame_zarr_is_streamed_one_frame_at_a_time(tmp_path):
         assert len(df) == batch
         assert (df.level == df.stored_level).all() and (df.first == df.level).all()
         assert (df.n == mb * (1 << 20) // 8).all()
+
+
+def test_per_frame_stage_gets_its_frame_pose_and_only_its_batch_poses_key_it(tmp_path):
+    """A per-frame stage reading frame_poses gets its frame's row; editing the poses of one
+    batch's frames re-runs that batch only."""
+    import numpy as np
+    import pandas as pd
+
+    from lampflow.cache import read_output
+
+    s = make_tiny_survey(tmp_path / "p", n_frames=24, batch_size=8)
+    pipeline = TOY_PIPELINE.with_name("pipeline_poses.yaml")
+    lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
+    cache = s.parent / "cache"
+    rows = pd.concat([read_output(d, "pose", "parquet") for _, _, d in Cache(cache).entries("posed")])
+    assert len(rows) == 24 and (rows.n_rows == 1).all() and not rows.has_frame_id.any()
+    # the tiny survey walks x = 0.5 m/s from t0 = 0 at 30 fps: the row is the frame's own
+    assert np.allclose(rows.tx, 0.5 * rows.frame_id / 30.0, atol=1e-9)
+    first = run_ids(cache)
+    # move the 2 Hz trajectory from t = 1 s on: only frames after t = 0.5 s (frame 15)
+    # interpolate a moved pose, i.e. the third batch (frames 16-23)
+    poses = s.parent / "poses.tum"
+    out = []
+    for ln in poses.read_text().splitlines():
+        f = ln.split()
+        if f and not f[0].startswith("#") and float(f[0]) >= 1.0:
+            f[2] = "0.25"                                  # ty
+        out.append(" ".join(f))
+    poses.write_text("\n".join(out) + "\n")
+    lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
+    again = entries(cache)
+    redone = sorted(m["batch"] for k, m in again.items() if k[0] == "posed" and k not in first)
+    assert redone == [2]
