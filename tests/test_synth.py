@@ -190,3 +190,55 @@ def test_sensor_poses_reproduce_camera_poses_within_noise(demo):
         assert dt_err > 0 or rot_err > 0                 # the sensor is noisy, not a copy
         n_checked += 1
     assert n_checked >= 2
+
+
+# ------------------------------------------------------------------ louvred luminaire (model_4)
+def _look_at(eye, target):
+    from lampflow.transforms import make_pose
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    return make_pose(np.c_[x, np.cross(z, x), z], eye)
+
+
+def test_louvre_blades_occlude_the_recessed_emitter():
+    """model_4's emitter is its reflector 40 mm up the cavity: the 15 transverse blades and the
+    cavity walls in front of it hide part of it (a louvred luminaire), model_1's diffuser is flush.
+    The ground-truth visible fraction does not count the luminaire's own louvres as occlusion,
+    but is 0 below the cut-off angle, where the cavity hides the whole reflector."""
+    from lampflow.camera import read_camera_yaml
+    from lampflow.synth.renderer import SceneRenderer
+    from lampflow.synth.scenes import SCENE_BUILDERS
+    from lampflow.synth.survey import _scene_rng
+    cat, _ = load_catalogue(DEFAULT_CATALOGUE)
+    cam = read_camera_yaml(Path(__file__).resolve().parent.parent / "examples" / "demo" / "camera.yaml")
+    r = SceneRenderer(SCENE_BUILDERS["demo"](_scene_rng("demo", 0, 1)), cat, cam, _scene_rng("demo", 0, 3), 1)
+    out = {}
+    for model, view_deg in (("model_1", 35.0), ("model_4", 35.0), ("model_4", 8.0)):
+        lamp = next(lp for lp in r.lamps if lp.model_id == model and lp.state == "healthy")
+        c, ax = lamp.T_W_O[:3, 3], lamp.T_W_O[:3, 0]
+        e = np.radians(view_deg)    # seen along the lamp's long axis, this far above the emitter plane
+        T_W_C = _look_at(c + 1.6 * (np.cos(e) * ax - np.sin(e) * np.array([0, 0, 1.0])), c)
+        frame, rows, _ = r.render(0, T_W_C, np.zeros(2), 1 / 30, np.random.default_rng(0))
+        row = next(x for x in rows if x["lamp_id"] == lamp.lamp_id)
+        px = np.array(json.loads(row["emitter_px"]))
+        # intensity along the emitter's centre line (short-side midpoints, 8 % inset)
+        a, b = (px[0] + px[3]) / 2, (px[1] + px[2]) / 2
+        s = np.linspace(0.08, 0.92, 400)
+        line = a + s[:, None] * (b - a)
+        prof = cv2.remap(frame.astype(np.float32), line[:, 0].astype(np.float32).reshape(1, -1),
+                         line[:, 1].astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR)[0]
+        bright = prof >= 235
+        dark_runs = int(np.sum(bright[:-1] & ~bright[1:]))        # bright → dark transitions
+        mask = np.zeros(frame.shape, np.uint8)
+        cv2.fillPoly(mask, [np.round(px * 16).astype(np.int32)], 1, shift=4)
+        lit = float((frame[mask.astype(bool)] >= 235).mean())
+        out[model, view_deg] = (dark_runs, row["visible_fraction"], lit)
+    n1, vis1, lit1 = out["model_1", 35.0]
+    n4, vis4, lit4 = out["model_4", 35.0]
+    _, vis_low, lit_low = out["model_4", 8.0]
+    assert n1 == 0 and vis1 > 0.95 and lit1 > 0.9                # a flush opal diffuser: one lit area
+    assert n4 >= 10 and lit4 < 0.75                              # blades across the lit reflector
+    assert vis4 > 0.95                                           # nothing else hides it
+    assert vis_low == 0.0 and lit_low < 0.02                     # below the cut-off: no lit surface

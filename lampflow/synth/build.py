@@ -306,10 +306,12 @@ def _housing_parts(model):
     cz = tri[:, :, 2]
     # suspension: faces reaching above the body (cables, rods)
     susp = np.any(cz < -(body_h + 0.004), axis=1)
-    # emissive part: faces lying on the emitter polygon near z = 0
+    # emissive part: the faces on the emitter polygon at the emissive depth z_e — the
+    # diffuser at the opening (z = 0), or a reflector recessed behind louvres
+    z_e = _emissive_depth(model.emitter_corners, tri[~susp])
     poly = Polygon(model.emitter_corners[:, :2]).buffer(0.0015)
     cen = tri.mean(1)
-    on_plane = (cen[:, 2] > -0.0045) & (cen[:, 2] < 0.0003)
+    on_plane = (cen[:, 2] > z_e - 0.0045) & (cen[:, 2] < z_e + 0.0003)
     from shapely import contains_xy
     emissive = on_plane & contains_xy(poly, cen[:, 0], cen[:, 1])
     keep = ~(susp | emissive)
@@ -322,7 +324,41 @@ def _housing_parts(model):
             m = np.sign(sv[:, 0]) == sgn
             if m.any():
                 attach.append(sv[m, :2].mean(0))
-    return housing, attach, body_h
+    return housing, attach, body_h, z_e
+
+
+def _emissive_depth(corners: np.ndarray, tri: np.ndarray, inset_m: float = 0.002, n: int = 41) -> float:
+    """z (frame O) of the surface seen straight from below (+z, the floor side) through the emitter polygon.
+
+    On a grid inside the polygon (inset by ``inset_m``), the first surface a ray going
+    up (−z) meets is the highest-z face above the point; the emissive surface is the
+    most common such depth (median): 0 for a diffuser on the opening; for a louvred
+    luminaire (catalogue model_4) the reflector at the top of the cavity, since thin
+    blades cover only a few grid points. The emitter is rendered there, so the blades
+    and the cavity walls in front of it occlude it as in a real louvred luminaire.
+    """
+    from shapely import contains_xy
+    poly = Polygon(np.asarray(corners, float)[:, :2]).buffer(-inset_m)
+    if poly.is_empty:
+        return 0.0
+    x0, y0, x1, y1 = poly.bounds
+    X, Y = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+    X, Y = X.ravel(), Y.ravel()
+    inside = contains_xy(poly, X, Y)
+    X, Y = X[inside], Y[inside]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    flat = np.abs(det) > 1e-12                     # faces not seen edge-on from below
+    a, b, c, det = a[flat], b[flat], c[flat], det[flat]
+    px, py = X[:, None], Y[:, None]
+    w1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])) / det
+    w2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    w0 = 1 - w1 - w2
+    hit = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
+    z = np.where(hit, w0 * a[:, 2] + w1 * b[:, 2] + w2 * c[:, 2], -np.inf)
+    first = z.max(1)                                # +z towards the floor: the first surface hit from below
+    first = first[np.isfinite(first)]
+    return float(np.median(first)) if len(first) else 0.0
 
 
 def _emitter_tris(corners: np.ndarray, nu: int = 24, nv: int = 3):
@@ -369,7 +405,7 @@ def build_lamps(mb: MeshBuilder, spec, catalogue, rng, n_frames: int):
         model = catalogue.models[slot.model_id]
         if slot.model_id not in parts:
             parts[slot.model_id] = _housing_parts(model)
-        housing, attach, body_h = parts[slot.model_id]
+        housing, attach, body_h, z_e = parts[slot.model_id]
         room = room_of[slot.space_id]
         zc = room.z_ceiling
         suspended = model.meta.get("mounting") == "suspended"
@@ -402,7 +438,9 @@ def build_lamps(mb: MeshBuilder, spec, catalogue, rng, n_frames: int):
         state = "healthy" if r < 0.82 else "dim" if r < 0.89 else "aged" if r < 0.95 else "flicker"
         intensity = {"healthy": 1.0, "dim": 0.3, "aged": 1.0, "flicker": 1.0}[state] * rng.uniform(0.85, 1.0)
         corners_O = model.emitter_corners * scale
-        tris_O, uv = _emitter_tris(corners_O)
+        # drawn on the emissive surface (recessed for louvred models); ground truth keeps
+        # the catalogue polygon (the opening, z = 0)
+        tris_O, uv = _emitter_tris(corners_O + [0.0, 0.0, z_e * scale[2]])
         tris_W = transform_points(T_W_O, tris_O.reshape(-1, 3)).reshape(-1, 3, 3)
         dirt = smooth_noise(rng, 6, 0.25)
         u = uv[..., 0]
@@ -414,6 +452,15 @@ def build_lamps(mb: MeshBuilder, spec, catalogue, rng, n_frames: int):
         g = np.clip(g, 0, 1)
         lamp = LampInstance(f"L{i + 1:03d}", slot.model_id, slot.space_id, T_W_O, scale, state, intensity,
                             transform_points(T_W_O, corners_O))
+        # the lit (rendered) emitter polygon, world: the ground-truth visible fraction is
+        # measured on it (louvres and cavity walls in front of a recessed emitter hide it)
+        lamp.extra["lit_W"] = transform_points(T_W_O, corners_O + [0.0, 0.0, z_e * scale[2]])
+        if z_e < -1e-4:
+            # a recessed emitter: the luminaire's own triangles (housing + emitter), world, so
+            # the renderer can tell how much of the lit polygon the luminaire itself hides
+            # (louvres, cavity walls); flush emitters keep the plain visible fraction
+            lamp.extra["self_tris_W"] = np.concatenate(
+                [transform_points(T_render, housing.vertices)[housing.faces], tris_W]).astype(np.float32)
         if state == "flicker":
             # a failing tube: mostly on, with frame-to-frame drops (30 fps samples a 100 Hz flicker)
             f = np.clip(1 - np.abs(rng.normal(0, 0.35, n_frames)), 0.08, 1.0)

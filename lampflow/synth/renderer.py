@@ -10,7 +10,14 @@ pixels of the rendered emitter polygon that are inside the output image and not
 occluded (depth buffer vs the emitter plane's depth along each pixel ray, 3 mm + 0.1 %
 tolerance), divided by the polygon's full projected area; ``distance_m`` = camera
 centre to emitter centre; ``elevation_deg`` = angle of the line of sight above the
-(horizontal) ceiling plane; ``emitter_px`` = the catalogue emitter corners, in
+(horizontal) ceiling plane. The polygon is the emitter as rendered: the catalogue
+polygon, or for a luminaire whose emissive surface is recessed behind louvres
+(model_4: the reflector 40 mm up the cavity, ``build._emissive_depth``) that surface.
+For such a recessed emitter the fraction is relative to the part of the polygon the
+luminaire itself does not hide (a depth render of those luminaires alone): its own
+louvre blades and cavity walls do not lower it, other objects and the image border
+do; one whose louvres/cavity hide ≥ 98 % of its lit surface (seen below the cut-off
+angle) gets 0. ``emitter_px`` = the catalogue emitter corners, in
 catalogue order, projected with the exact pose and the camera's distortion (they
 may fall outside the image). A row is written for every lamp whose emitter is in
 front of the camera and overlaps the image (visible_fraction may be 0: occluded);
@@ -79,6 +86,13 @@ class SceneRenderer:
         uv = uv.reshape(Hr, Wr, 2)
         self.valid = (uv[..., 0] >= -0.5) & (uv[..., 0] < cam.width - 0.5) & \
                      (uv[..., 1] >= -0.5) & (uv[..., 1] < cam.height - 0.5)
+        # the recessed-emitter luminaires alone (depth only): what each hides of its own lit polygon
+        own = [lp.extra["self_tris_W"] for lp in self.lamps if "self_tris_W" in lp.extra]
+        self.self_scene = None
+        if own:
+            self.self_scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[0, 0, 0])
+            self.self_scene.add(pyrender.Mesh([pyrender.Primitive(
+                positions=np.concatenate(own).reshape(-1, 3), material=material(0, 0), mode=4)]))
         self.vignette = effects.vignetting_map(cam.width, cam.height)
         self.ae = effects.AutoExposure(target=0.47 * spec.exposure_bias)
         self.nominal_corners = {m.id: m.emitter_corners for m in catalogue}
@@ -147,17 +161,22 @@ class SceneRenderer:
     def visibility(self, frame_id: int, T_W_C: np.ndarray, depth: np.ndarray) -> list[dict]:
         """Ground-truth rows (CONTRACTS §5 visibility.csv) of one frame."""
         rows = []
+        depth_self = None
+        if self.self_scene is not None:
+            _, depth_self = shared_render.render(self.self_scene, self.rcam, T_W_C, depth_only=True,
+                                                 znear=0.1, zfar=80.0)
         T_C_W = invert(T_W_C)
         K = self.rcam.K
         Hr, Wr = depth.shape
         cpos = T_W_C[:3, 3]
         for lamp in self.lamps:
-            pc = transform_points(T_C_W, lamp.emitter_W)
+            # the lit polygon: the emitter as rendered (recessed behind louvres for model_4)
+            pc = transform_points(T_C_W, lamp.extra.get("lit_W", lamp.emitter_W))
             if np.any(pc[:, 2] < 0.05):
                 continue
             T_C_O = T_C_W @ lamp.T_W_O
             n_C = T_C_O[:3, 2]
-            p0 = T_C_O[:3, 3]
+            p0 = pc.mean(0)             # a point of the lit plane
             uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
             x, y = uv[:, 0], uv[:, 1]
             area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
@@ -174,9 +193,16 @@ class SceneRenderer:
                 rays = self.rays[y0:y1, x0:x1]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     zplane = float(n_C @ p0) / (rays @ n_C)
+                tol = 0.003 + 0.001 * zplane
                 d = depth[y0:y1, x0:x1]
-                seen = inview & (d > 0) & (d >= zplane - (0.003 + 0.001 * zplane))
-                vis = min(1.0, float(seen.sum()) / max(area, 1.0))
+                seen = inview & (d > 0) & (d >= zplane - tol)
+                own = 1.0
+                if "self_tris_W" in lamp.extra:
+                    # the part of a recessed lit polygon its own louvres and cavity walls let through
+                    ds = depth_self[y0:y1, x0:x1]
+                    on = mask.astype(bool)
+                    own = float((on & (ds > 0) & (ds >= zplane - tol)).sum()) / max(float(on.sum()), 1.0)
+                vis = min(1.0, float(seen.sum()) / max(area * own, 1.0)) if own >= 0.02 else 0.0
             else:
                 vis = 0.0
             dvec = lamp.T_W_O[:3, 3] - cpos
