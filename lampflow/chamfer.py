@@ -13,7 +13,8 @@ penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
     x1/y1 exclusive, frame pixels; ``None`` = whole frame).
 :class:`DistanceTensors` fields
     ``dt3``        (N, h, w) float32 — DT3_V, px.
-    ``idt3``       (N, h, w) float32 — IDT3_V, px·px (integral of ``dt3`` along each bin's direction).
+    ``idt3``       (N, h, w) float32 — IDT3_V, px·px (integral of ``dt3`` along each bin's direction);
+                   None when built with ``integral=False``.
     ``dt3_smooth`` (N, h, w) float32 or None — ``dt3`` smoothed [0.25, 0.5, 0.25] along orientation.
     ``origin``     (x0, y0) int — frame pixel of tensor index ``[:, 0, 0]``. A frame pixel
                    (u, v) is tensor index ``[:, v - y0, u - x0]``. Every function below that
@@ -27,6 +28,12 @@ penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
 ``segment_costs(tensors, segs_px)``: (M, 4) frame-pixel segments → (M,) summed DT3 along
     each segment (px·px) and (M,) segment lengths (px); FDCM cost of a template =
     Σ costs / (Σ lengths · truncate_px) ∈ [0, 1] (:func:`template_cost`).
+``shift_costs(tensors, segs_px, starts, shifts)``: FDCM costs of many templates (rows
+    ``starts[t]:starts[t+1]``) at many image shifts in one numba call → (T, K) (the selection's search).
+``segment_costs_direct(edge_segs_px, box, query_px)``: ``segment_costs(segment_tensors(...), query_px)``
+    evaluated at the query segments' pixels only (exact Euclidean DT; the selection's backward term).
+``float16_tensors(dt3, smooth_float32=False)``: float16 DT3 and (float16 or float32) smoothed DT3
+    in one pass — the tensors stage's stored form; ``integral_images`` also takes a float16 DT3.
 ``sample_tensor(tensor, origin, u, v, theta)``: bilinear in (u, v), linear-cyclic in
     orientation (D2CO's residual lookup); off-tensor points get ``truncate_px``.
 ``direction_bin(theta, n_bins)`` / ``normal_to_direction(phi)``.
@@ -73,6 +80,7 @@ __all__ = [
     "edge_windows", "windowed_distance_transforms",
     "orientation_recursion", "integral_images", "smooth_orientation",
     "minor_offsets", "segment_costs", "template_cost", "sample_tensor", "segment_tensors",
+    "shift_costs", "raster_segments", "segment_costs_direct", "float16_tensors",
 ]
 
 
@@ -108,12 +116,21 @@ def minor_offsets(n_bins: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, 
 
 # --------------------------------------------------------------------------- edges
 def detect_segments(image: np.ndarray, min_length_px: float = 0.0) -> np.ndarray:
-    """LSD line segments of a greyscale uint8 image: (S, 4) float32 (x0, y0, x1, y1), px of ``image``."""
-    lsd = cv2.createLineSegmentDetector()
+    """LSD line segments of a greyscale uint8 image: (S, 4) float32 (x0, y0, x1, y1), px of ``image``.
+
+    Pixel centres at integers (the project's convention). OpenCV's LSD runs on the image
+    Gaussian-subsampled by ``scale`` (0.8) and maps back with ``x / scale``, which puts
+    every segment ``0.5 - 0.5 / scale`` = −0.125 px off in x and y (measured on slanted
+    step edges at known sub-pixel positions: −0.123 ± 0.02 px, either polarity; 0.000
+    with scale 1). The centre-preserving map is ``(x_s + 0.5) / scale − 0.5``: that
+    offset is added back.
+    """
+    scale = 0.8  # OpenCV's (and LSD's) default
+    lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD, scale)
     lines = lsd.detect(np.ascontiguousarray(image))[0]
     if lines is None:
         return np.zeros((0, 4), np.float32)
-    segs = np.asarray(lines, np.float32).reshape(-1, 4)
+    segs = np.asarray(lines, np.float32).reshape(-1, 4) + np.float32(0.5 / scale - 0.5)
     if min_length_px > 0:
         segs = segs[np.hypot(segs[:, 2] - segs[:, 0], segs[:, 3] - segs[:, 1]) >= min_length_px]
     return segs
@@ -283,6 +300,38 @@ def _integral_kernel(dt3, x_major, offsets, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _integral_f16_kernel(bits, table, x_major, offsets, out):
+    # _integral_kernel reading float16 DT3 (its bits, decoded exactly by ``table``).
+    # Loops keep x innermost (contiguous memory) for every bin: x-major lines step
+    # one row per column at most, so rows are visited in the order that makes the
+    # predecessor (x-1, y-dy) already final (ascending rows for dy >= 0, else descending).
+    n, h, w = bits.shape
+    for i in range(n):
+        if x_major[i]:
+            ascending = offsets[i, w - 1] >= 0
+            for r in range(h):
+                y = r if ascending else h - 1 - r
+                out[i, y, 0] = table[bits[i, y, 0]]
+                for x in range(1, w):
+                    yp = y - (offsets[i, x] - offsets[i, x - 1])
+                    if 0 <= yp < h:
+                        out[i, y, x] = table[bits[i, y, x]] + out[i, yp, x - 1]
+                    else:
+                        out[i, y, x] = table[bits[i, y, x]]
+        else:
+            for x in range(w):
+                out[i, 0, x] = table[bits[i, 0, x]]
+            for y in range(1, h):
+                dx = offsets[i, y] - offsets[i, y - 1]
+                for x in range(w):
+                    xp = x - dx
+                    if 0 <= xp < w:
+                        out[i, y, x] = table[bits[i, y, x]] + out[i, y - 1, xp]
+                    else:
+                        out[i, y, x] = table[bits[i, y, x]]
+
+
+@numba.njit(cache=True, nogil=True)
 def _smooth_kernel(dt3, out):
     n, m = dt3.shape  # (N, h*w)
     for i in range(n):
@@ -298,48 +347,214 @@ def _offset(slope, m):
 
 
 @numba.njit(cache=True, nogil=True)
-def _segment_costs_kernel(idt3, segs, bins, x_major, slope, truncate, costs, lengths):
+def _segment_line(a0, a1, b0, b1, xm, s):
+    """Rasterized line of one segment in bin geometry (x-major ``xm``, slope ``s``):
+    (m0, m1, base, arc) — pixels (m, base + offset(s, m)) for m in (m0, m1] (major, minor)."""
+    if xm:
+        ma, na, mb, nb = a0, a1, b0, b1
+    else:
+        ma, na, mb, nb = a1, a0, b1, b0
+    if mb < ma:  # walk in increasing major coordinate
+        ma, na, mb, nb = mb, nb, ma, na
+    m0 = int(math.floor(ma + 0.5))
+    n0 = int(math.floor(na + 0.5))
+    m1 = int(math.floor(mb + 0.5))
+    return m0, m1, n0 - _offset(s, m0), math.sqrt(1.0 + s * s)
+
+
+@numba.njit(cache=True, nogil=True)
+def _one_segment_cost(idt3, a0, a1, b0, b1, i, xm, s, truncate):
+    """(cost, length) of one segment (tensor px) of bin ``i`` from IDT3: two lookups."""
     n, h, w = idt3.shape
+    if xm:
+        size_m, size_n = w, h
+    else:
+        size_m, size_n = h, w
+    m0, m1, base, arc = _segment_line(a0, a1, b0, b1, xm, s)
+    npix = m1 - m0  # the rasterized line's pixels with major coordinate in (m0, m1]
+    length = npix * arc
+    if npix <= 0:
+        return 0.0, length
+    lo = max(m0 + 1, 0)  # minor(m) = base + offset(m), monotone in m
+    hi = min(m1, size_m - 1)
+    while lo <= hi and not (0 <= base + _offset(s, lo) < size_n):
+        lo += 1
+    while hi >= lo and not (0 <= base + _offset(s, hi) < size_n):
+        hi -= 1
+    if hi < lo:
+        return npix * truncate * arc, length
+    nh = base + _offset(s, hi)
+    top = idt3[i, nh, hi] if xm else idt3[i, hi, nh]
+    bot = 0.0
+    if lo - 1 >= 0:
+        nl = base + _offset(s, lo - 1)
+        if 0 <= nl < size_n:  # else the line enters the tensor at lo: integral starts at 0
+            bot = idt3[i, nl, lo - 1] if xm else idt3[i, lo - 1, nl]
+    inside = hi - lo + 1
+    return (top - bot + (npix - inside) * truncate) * arc, length
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_costs_kernel(idt3, segs, bins, x_major, slope, truncate, costs, lengths):
     for k in range(segs.shape[0]):
         i = bins[k]
-        xm = x_major[i]
-        s = slope[i]
+        costs[k], lengths[k] = _one_segment_cost(idt3, segs[k, 0], segs[k, 1], segs[k, 2], segs[k, 3],
+                                                 i, x_major[i], slope[i], truncate)
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_costs_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, shifts, x_major, slope, truncate, out):
+    # Every template (segment k belongs to template trial[k]) at every shift in one call.
+    # Segments are visited in ``order`` (by bin, then row): one bin's IDT3 plane stays in
+    # cache across all templates; the shift loop is innermost for the same reason
+    # (measured 3x faster than template by template on a 60x180x180 ROI).
+    # Coordinates are formed as (seg + shift) - origin, the order segment_costs uses.
+    K = shifts.shape[0]
+    cost = np.zeros((n_t, K))
+    length = np.zeros((n_t, K))
+    for kk in range(order.shape[0]):
+        k = order[kk]
+        t = trial[k]
+        i = bins[k]
+        xm, s = x_major[i], slope[i]
+        for j in range(K):
+            du, dv = shifts[j, 0], shifts[j, 1]
+            c, l = _one_segment_cost(idt3, (segs[k, 0] + du) - ox, (segs[k, 1] + dv) - oy,
+                                     (segs[k, 2] + du) - ox, (segs[k, 3] + dv) - oy,
+                                     i, xm, s, truncate)
+            cost[t, j] += c
+            length[t, j] += l
+    for t in range(n_t):
+        for j in range(K):
+            out[t, j] = cost[t, j] / (length[t, j] * truncate) if length[t, j] > 0 else np.nan
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_costs_int_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, ishifts, x_major, slope,
+                            offsets, truncate, out):
+    # _shift_costs_kernel for whole-pixel shifts: the rounded end points of a shifted
+    # segment are the unshifted ones plus the shift (floor(a + k + 0.5) = floor(a + 0.5) + k),
+    # so each segment is rounded once and the minor offsets come from ``offsets``
+    # (_offsets_table, covering every in-tensor major coordinate). Same values as the
+    # general kernel (which rounds (seg + shift) - origin in float64).
+    n, h, w = idt3.shape
+    K = ishifts.shape[0]
+    cost = np.zeros((n_t, K))
+    length = np.zeros((n_t, K))
+    for kk in range(order.shape[0]):
+        k = order[kk]
+        t = trial[k]
+        i = bins[k]
+        xm, s = x_major[i], slope[i]
         if xm:
-            ma, na, mb, nb = segs[k, 0], segs[k, 1], segs[k, 2], segs[k, 3]
+            ma, na, mb = segs[k, 0] - ox, segs[k, 1] - oy, segs[k, 2] - ox
+            if mb < ma:
+                ma, na, mb = mb, segs[k, 3] - oy, ma
             size_m, size_n = w, h
         else:
-            ma, na, mb, nb = segs[k, 1], segs[k, 0], segs[k, 3], segs[k, 2]
+            ma, na, mb = segs[k, 1] - oy, segs[k, 0] - ox, segs[k, 3] - oy
+            if mb < ma:
+                ma, na, mb = mb, segs[k, 2] - ox, ma
             size_m, size_n = h, w
-        if mb < ma:  # walk in increasing major coordinate
-            ma, na, mb, nb = mb, nb, ma, na
-        m0 = int(math.floor(ma + 0.5))
-        n0 = int(math.floor(na + 0.5))
-        m1 = int(math.floor(mb + 0.5))
-        npix = m1 - m0  # the rasterized line's pixels with major coordinate in (m0, m1]
+        m0u = int(math.floor(ma + 0.5))
+        n0u = int(math.floor(na + 0.5))
+        m1u = int(math.floor(mb + 0.5))
         arc = math.sqrt(1.0 + s * s)
+        npix = m1u - m0u
+        for j in range(K):
+            dm, dn = (ishifts[j, 0], ishifts[j, 1]) if xm else (ishifts[j, 1], ishifts[j, 0])
+            length[t, j] += npix * arc
+            if npix <= 0:
+                continue
+            m0 = m0u + dm
+            m1 = m1u + dm
+            o0 = offsets[i, m0] if 0 <= m0 < size_m else _offset(s, m0)
+            base = n0u + dn - o0
+            lo = max(m0 + 1, 0)
+            hi = min(m1, size_m - 1)
+            while lo <= hi and not (0 <= base + offsets[i, lo] < size_n):
+                lo += 1
+            while hi >= lo and not (0 <= base + offsets[i, hi] < size_n):
+                hi -= 1
+            if hi < lo:
+                cost[t, j] += npix * truncate * arc
+                continue
+            nh = base + offsets[i, hi]
+            top = idt3[i, nh, hi] if xm else idt3[i, hi, nh]
+            bot = 0.0
+            if lo - 1 >= 0:
+                nl = base + offsets[i, lo - 1]
+                if 0 <= nl < size_n:
+                    bot = idt3[i, nl, lo - 1] if xm else idt3[i, lo - 1, nl]
+            cost[t, j] += (top - bot + (npix - (hi - lo + 1)) * truncate) * arc
+    for t in range(n_t):
+        for j in range(K):
+            out[t, j] = cost[t, j] / (length[t, j] * truncate) if length[t, j] > 0 else np.nan
+
+
+@numba.njit(cache=True, nogil=True)
+def _zero_pixels(imgs):
+    n, h, w = imgs.shape
+    cnt = 0
+    for i in range(n):
+        for y in range(h):
+            for x in range(w):
+                if imgs[i, y, x] == 0:
+                    cnt += 1
+    lb = np.empty(cnt, np.int64)
+    ys = np.empty(cnt, np.int64)
+    xs = np.empty(cnt, np.int64)
+    c = 0
+    for i in range(n):
+        for y in range(h):
+            for x in range(w):
+                if imgs[i, y, x] == 0:
+                    lb[c], ys[c], xs[c] = i, y, x
+                    c += 1
+    return lb, ys, xs
+
+
+@numba.njit(cache=True, nogil=True)
+def _direct_costs_kernel(ex, ey, estart, ebin, ebox, q, qbins, x_major, slope, w, h, n,
+                         truncate, d, costs, lengths):
+    # FDCM segment cost of query segments ``q`` (box px) in the DT3 of edge pixels
+    # (ex, ey) grouped per edge segment (estart, bin ebin, pixel box ebox), computed
+    # at the query pixels only: DT3(x, i) = min(truncate, min_e |x - e| + d·circ|i - bin(e)|)
+    # (the truncated-then-recursed DT3 of build_tensors, for the exact Euclidean DT).
+    # A segment whose box is farther than the best value so far is skipped (exact bound).
+    n_e = ebin.shape[0]
+    for k in range(q.shape[0]):
+        i = qbins[k]
+        xm, s = x_major[i], slope[i]
+        size_m, size_n = (w, h) if xm else (h, w)
+        m0, m1, base, arc = _segment_line(q[k, 0], q[k, 1], q[k, 2], q[k, 3], xm, s)
+        npix = m1 - m0
         lengths[k] = npix * arc
-        if npix <= 0:
-            costs[k] = 0.0
-            continue
-        base = n0 - _offset(s, m0)  # minor(m) = base + offset(m), monotone in m
-        lo = max(m0 + 1, 0)
-        hi = min(m1, size_m - 1)
-        while lo <= hi and not (0 <= base + _offset(s, lo) < size_n):
-            lo += 1
-        while hi >= lo and not (0 <= base + _offset(s, hi) < size_n):
-            hi -= 1
-        if hi < lo:
-            costs[k] = npix * truncate * arc
-            continue
-        nh = base + _offset(s, hi)
-        top = idt3[i, nh, hi] if xm else idt3[i, hi, nh]
-        bot = 0.0
-        if lo - 1 >= 0:
-            nl = base + _offset(s, lo - 1)
-            if 0 <= nl < size_n:  # else the line enters the tensor at lo: integral starts at 0
-                bot = idt3[i, nl, lo - 1] if xm else idt3[i, lo - 1, nl]
-        inside = hi - lo + 1
-        costs[k] = (top - bot + (npix - inside) * truncate) * arc
+        acc = 0.0
+        for m in range(m0 + 1, m1 + 1):
+            nn = base + _offset(s, m)
+            if not (0 <= m < size_m and 0 <= nn < size_n):
+                acc += truncate
+                continue
+            x, y = (m, nn) if xm else (nn, m)
+            best = truncate
+            for e in range(n_e):
+                c = abs(i - ebin[e])
+                pen = d * min(c, n - c)
+                if pen >= best:
+                    continue
+                gx = max(ebox[e, 0] - x, 0, x - ebox[e, 2])
+                gy = max(ebox[e, 1] - y, 0, y - ebox[e, 3])
+                if pen + math.sqrt(gx * gx + gy * gy) >= best:
+                    continue
+                for p in range(estart[e], estart[e + 1]):
+                    dx = x - ex[p]
+                    dy = y - ey[p]
+                    v = pen + math.sqrt(dx * dx + dy * dy)
+                    if v < best:
+                        best = v
+            acc += best
+        costs[k] = acc * arc if npix > 0 else 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -379,6 +594,83 @@ def _sample_kernel(t, u, v, c, truncate, out):
         out[k] = acc
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _f16_bits(x):
+    # float32 bits x → float16 bits, round to nearest even: numpy's astype(float16)
+    # (tests/test_chamfer.py compares every 97th float32; NaN payloads aside).
+    sign = (x >> 16) & 0x8000
+    a = x & 0x7FFFFFFF
+    if 0x38800000 <= a < 0x477FF000:  # normal half: the common case
+        return sign | ((a - 0x38000000 + 0xFFF + ((a >> 13) & 1)) >> 13)
+    if a >= 0x7F800000:  # inf / nan
+        return sign | (0x7E00 if a > 0x7F800000 else 0x7C00)
+    if a >= 0x477FF000:  # rounds to >= 65520: inf
+        return sign | 0x7C00
+    if a < 0x33000000:  # rounds to zero
+        return sign
+    sh = 126 - (a >> 23)  # subnormal half, or rounds up to the smallest normal
+    m = (a & 0x7FFFFF) | 0x800000
+    q = m >> sh
+    rem = m & ((1 << sh) - 1)
+    half = 1 << (sh - 1)
+    if rem > half or (rem == half and (q & 1) == 1):
+        q += 1
+    return sign | q
+
+
+@numba.njit(cache=True, nogil=True)
+def _smooth_f16_kernel(dt3_bits, row, row_bits, dt3_out, smooth_out):
+    # One pass over DT3 (N, h*w) as float32 bits: float16 of DT3 and of its orientation
+    # smoothing [0.25, 0.5, 0.25] (cyclic), what the tensors stage stores; the float32
+    # smoothed tensor is never materialised (``row``/``row_bits``: one float32 scratch
+    # row and its uint32 view — the same memory).
+    n, m = dt3_bits.shape
+    dt3 = dt3_bits.view(np.float32)
+    for i in range(n):
+        a = (i - 1) % n
+        b = (i + 1) % n
+        for p in range(m):
+            row[p] = np.float32(0.25) * (dt3[a, p] + dt3[b, p]) + np.float32(0.5) * dt3[i, p]
+        for p in range(m):
+            smooth_out[i, p] = _f16_bits(row_bits[p])
+            dt3_out[i, p] = _f16_bits(dt3_bits[i, p])
+
+
+_F16_TABLE = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _smooth_f32_kernel(dt3_bits, dt3_out, smooth_out):
+    # _smooth_f16_kernel with the smoothed DT3 kept float32 (the _smooth_kernel values)
+    n, m = dt3_bits.shape
+    dt3 = dt3_bits.view(np.float32)
+    for i in range(n):
+        a = (i - 1) % n
+        b = (i + 1) % n
+        for p in range(m):
+            smooth_out[i, p] = np.float32(0.25) * (dt3[a, p] + dt3[b, p]) + np.float32(0.5) * dt3[i, p]
+            dt3_out[i, p] = _f16_bits(dt3_bits[i, p])
+
+
+def float16_tensors(dt3: np.ndarray, smooth_float32: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(dt3.astype(float16), smooth_orientation(dt3).astype(float16))`` in one pass (same bits).
+
+    ``smooth_float32``: the smoothed tensor as :func:`smooth_orientation` gives it (float32).
+    """
+    dt3 = np.ascontiguousarray(dt3, np.float32)
+    n = dt3.shape[0]
+    d16 = np.empty(dt3.shape, np.uint16)
+    if smooth_float32:
+        s32 = np.empty(dt3.shape, np.float32)
+        _smooth_f32_kernel(dt3.reshape(n, -1).view(np.uint32), d16.reshape(n, -1), s32.reshape(n, -1))
+        return d16.view(np.float16), s32
+    s16 = np.empty(dt3.shape, np.uint16)
+    row = np.empty(dt3[0].size, np.float32)
+    _smooth_f16_kernel(dt3.reshape(n, -1).view(np.uint32), row, row.view(np.uint32),
+                       d16.reshape(n, -1), s16.reshape(n, -1))
+    return d16.view(np.float16), s16.view(np.float16)
+
+
 # --------------------------------------------------------------------------- tensor steps
 def orientation_recursion(dt: np.ndarray, penalty_px_per_bin: float, inplace: bool = False) -> np.ndarray:
     """DT3(x, i) = min_j [DT_j(x) + d·circ|i − j|] (Liu's FDCM), on a float32 copy of ``dt``.
@@ -403,11 +695,16 @@ def integral_images(dt3: np.ndarray) -> np.ndarray:
 
     Major-axis stepping with rounded minor offsets (:func:`minor_offsets`); the sum
     starts where the rasterized line enters the tensor. (N, h, w) float32, px².
+    A float16 ``dt3`` (the tensors stage's stored form) gives the integral of its
+    float32 values without a float32 copy.
     """
     n, h, w = dt3.shape
     x_major, _, offsets = minor_offsets(n, h, w)
     out = np.empty((n, h, w), np.float32)
-    _integral_kernel(np.ascontiguousarray(dt3, np.float32), x_major, offsets, out)
+    if dt3.dtype == np.float16:  # stored DT3: decoded on the fly, same sums as float32 input
+        _integral_f16_kernel(np.ascontiguousarray(dt3).view(np.uint16), _F16_TABLE, x_major, offsets, out)
+    else:
+        _integral_kernel(np.ascontiguousarray(dt3, np.float32), x_major, offsets, out)
     return out
 
 
@@ -423,8 +720,8 @@ def smooth_orientation(dt3: np.ndarray) -> np.ndarray:
 class DistanceTensors:
     """DT3_V / IDT3_V of one ROI (or a whole frame); see the module docstring for the conventions."""
 
-    dt3: np.ndarray
-    idt3: np.ndarray
+    dt3: np.ndarray | None  # None only from a reader that asked for IDT3 alone
+    idt3: np.ndarray | None  # None when built with integral=False
     dt3_smooth: np.ndarray | None
     origin: tuple[int, int]
     truncate_px: float
@@ -434,26 +731,30 @@ class DistanceTensors:
     #: the same steps in CPU time of the computing thread, ms (= wall time on an idle machine)
     cpu_ms: dict = field(default_factory=dict)
 
+    def _shape(self):
+        return (self.dt3 if self.dt3 is not None else self.idt3).shape
+
     @property
     def n_bins(self) -> int:
-        return int(self.dt3.shape[0])
+        return int(self._shape()[0])
 
     @property
     def box(self) -> tuple[int, int, int, int]:
         """(x0, y0, x1, y1) frame pixels covered, x1/y1 exclusive."""
         x0, y0 = self.origin
-        return (x0, y0, x0 + self.dt3.shape[2], y0 + self.dt3.shape[1])
+        _, h, w = self._shape()
+        return (x0, y0, x0 + w, y0 + h)
 
     @property
     def nbytes(self) -> dict:
-        return {"dt3": int(self.dt3.nbytes), "idt3": int(self.idt3.nbytes),
-                "smooth": int(self.dt3_smooth.nbytes) if self.dt3_smooth is not None else 0}
+        b = int(np.prod(self._shape())) * 4  # float32 bytes of one tensor (Table 4), as computed
+        return {"dt3": b, "idt3": b, "smooth": b if self.dt3_smooth is not None else 0}
 
 
 def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = None, *,
                   n_bins: int = 60, truncate_px: float = 30.0, penalty_px_per_bin: float = 0.5,
                   dt_mask="precise", smooth: bool = True,
-                  min_segment_px: float = 0.0) -> DistanceTensors:
+                  min_segment_px: float = 0.0, integral: bool = True) -> DistanceTensors:
     """Edges → per-bin DT → DT3_V → IDT3_V (→ smoothed DT3 for D2CO) over ``box`` of ``image``.
 
     Paper §3.3 steps (i)–(v), FDCM (Liu et al.). Parameters
@@ -466,6 +767,8 @@ def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = Non
     dt_mask : "precise" (exact Euclidean) or 3/5 (OpenCV chamfer masks; D2CO uses 5).
     smooth : also compute ``dt3_smooth``.
     min_segment_px : LSD segments shorter than this are ignored, px.
+    integral : also compute ``idt3`` (False: ``idt3`` is None and ``timings_ms["integ"]`` 0 —
+        for a caller that stores DT3 and lets its reader integrate, :func:`integral_images`).
     """
     H, W = image.shape[:2]
     if box is None:
@@ -488,7 +791,7 @@ def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = Non
     tick()
     dt3 = orientation_recursion(dt, penalty_px_per_bin, inplace=True)  # dt is ours
     tick()
-    idt3 = integral_images(dt3)
+    idt3 = integral_images(dt3) if integral else None
     tick()
     dt3s = smooth_orientation(dt3) if smooth else None
     tick()
@@ -569,6 +872,130 @@ def segment_costs(tensors: DistanceTensors | tuple, segs_px: np.ndarray,
     lengths = np.empty(len(segs))
     _segment_costs_kernel(idt3, segs, np.asarray(bins, np.int64), x_major, slope,
                           float(trunc), costs, lengths)
+    return costs, lengths
+
+
+def shift_costs(tensors: DistanceTensors | tuple, segs_px: np.ndarray, starts: np.ndarray,
+                shifts: np.ndarray, bins: np.ndarray | None = None, integer_path: bool = True) -> np.ndarray:
+    """FDCM template costs of many templates at many image shifts in one call.
+
+    ``segs_px`` (M, 4) frame px holds the templates one after the other, template t
+    being rows ``starts[t]:starts[t + 1]``; ``shifts`` (K, 2) px. Returns (T, K): for
+    each template and shift Σ costs / (Σ lengths · truncate_px) of the shifted segments
+    (:func:`segment_costs` + :func:`template_cost`; NaN for a template without length).
+    ``bins``: (M,) direction bins (default: each segment's; a shift keeps directions).
+    Whole-pixel shifts take a faster kernel that rounds each segment once
+    (``integer_path=False`` forces the general one; both give the same costs up to float
+    rounding of the segment sums).
+    """
+    if isinstance(tensors, DistanceTensors):
+        idt3, origin, trunc = tensors.idt3, tensors.origin, tensors.truncate_px
+    else:
+        idt3, origin, trunc = tensors
+    n = idt3.shape[0]
+    segs = np.ascontiguousarray(segs_px, np.float64).reshape(-1, 4)
+    if bins is None:
+        bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n)
+    x_major, slope, _ = _bin_geometry(n)
+    starts = np.asarray(starts, np.int64)
+    n_t = len(starts) - 1
+    trial = np.repeat(np.arange(n_t, dtype=np.int64), np.diff(starts))
+    bins = np.asarray(bins, np.int64)
+    order = np.lexsort((np.floor(np.minimum(segs[:, 1], segs[:, 3])), bins)).astype(np.int64)
+    out = np.empty((n_t, len(shifts)))
+    shifts = np.ascontiguousarray(shifts, np.float64).reshape(-1, 2)
+    if integer_path and np.array_equal(shifts, np.round(shifts)) and float(origin[0]).is_integer() \
+            and float(origin[1]).is_integer():
+        _, h, w = idt3.shape
+        _shift_costs_int_kernel(idt3, float(origin[0]), float(origin[1]), segs, bins, trial, order, n_t,
+                                shifts.astype(np.int64), x_major, slope, _offsets_table(slope, max(h, w)),
+                                float(trunc), out)
+    else:
+        _shift_costs_kernel(idt3, float(origin[0]), float(origin[1]), segs, bins, trial, order, n_t,
+                            shifts, x_major, slope, float(trunc), out)
+    return out
+
+
+def raster_segments(segs: np.ndarray, shape: tuple[int, int], n_bins: int, tile_px: int = 16):
+    """Edge pixels of each direction bin (px of an image of ``shape``), grouped in tiles.
+
+    The segments are drawn as :func:`draw_orientation_images` / :func:`edge_windows` draw
+    them (cv2.line, 1/16 px end points, clipped to the image; a bin's edge pixels are the
+    union of its segments'), one image per bin that has segments, then the pixels are
+    grouped per bin into ``tile_px`` square tiles. Returns ``(ex, ey, start, bin, pixel_box)``:
+    the pixels of group g are ``start[g]:start[g+1]``, its bin ``bin[g]``, their bounding
+    box ``pixel_box[g]`` (x0, y0, x1, y1 inclusive).
+    """
+    h, w = shape
+    segs = np.asarray(segs, np.float32).reshape(-1, 4)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64),
+             np.zeros(0, np.int64), np.zeros((0, 4), np.int64))
+    if len(segs) == 0:
+        return empty
+    bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n_bins)
+    pts = np.round(segs.astype(np.float64) * 16).astype(np.int64)  # cv2.line fixed point, shift 4
+    lo = np.maximum(np.floor(np.minimum(segs[:, :2], segs[:, 2:])).astype(np.int64) - 2, 0)
+    hi = np.minimum(np.ceil(np.maximum(segs[:, :2], segs[:, 2:])).astype(np.int64) + 3, [w, h])
+    order = np.argsort(bins, kind="stable")
+    sb = bins[order]
+    first = np.r_[0, np.nonzero(np.diff(sb))[0] + 1]
+    wlo = np.minimum.reduceat(lo[order], first)  # per bin: its segments' box + 2 px, clipped
+    whi = np.maximum.reduceat(hi[order], first)
+    pts_l = (pts[order] - np.repeat(np.c_[wlo, wlo] * 16, np.diff(np.r_[first, len(order)]), axis=0)).tolist()
+    xs, ys, bs = [], [], []
+    for g, (f0, f1) in enumerate(zip(first.tolist(), np.r_[first[1:], len(order)].tolist())):
+        # the bin's window: a segment is clipped by cv2.line only where it leaves the
+        # image, as in the whole image
+        x0, y0 = int(wlo[g, 0]), int(wlo[g, 1])
+        x1, y1 = int(whi[g, 0]), int(whi[g, 1])
+        if x1 <= x0 or y1 <= y0:
+            continue
+        win = np.full((1, y1 - y0, x1 - x0), 255, np.uint8)
+        for a, b_, c, d in pts_l[f0:f1]:
+            cv2.line(win[0], (a, b_), (c, d), 0, 1, cv2.LINE_8, 4)
+        _, yy, xx = _zero_pixels(win)  # np.nonzero(win == 0), faster
+        xs.append(xx + x0)
+        ys.append(yy + y0)
+        bs.append(np.full(len(xx), int(sb[f0]), np.int64))
+    if not xs or sum(len(x) for x in xs) == 0:
+        return empty
+    ex, ey, lb = np.concatenate(xs), np.concatenate(ys), np.concatenate(bs)
+    tx, ty = ex // tile_px, ey // tile_px
+    key = (lb * ((h + tile_px - 1) // tile_px) + ty) * ((w + tile_px - 1) // tile_px) + tx
+    order = np.argsort(key, kind="stable")
+    key, ex, ey = key[order], ex[order], ey[order]
+    first = np.r_[0, np.nonzero(np.diff(key))[0] + 1]
+    start = np.r_[first, len(key)].astype(np.int64)
+    pbox = np.stack([np.minimum.reduceat(ex, first), np.minimum.reduceat(ey, first),
+                     np.maximum.reduceat(ex, first), np.maximum.reduceat(ey, first)], axis=1)
+    return (ex.astype(np.int64), ey.astype(np.int64), start, lb[order][first].astype(np.int64),
+            pbox.astype(np.int64))
+
+
+def segment_costs_direct(edge_segs_px: np.ndarray, box: tuple[int, int, int, int], query_px: np.ndarray, *,
+                         n_bins: int = 60, truncate_px: float = 30.0,
+                         penalty_px_per_bin: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """``segment_costs(segment_tensors(edge_segs_px, box, dt_mask="precise"), query_px)`` without the tensors.
+
+    The exact Euclidean DT3 is evaluated only at the query segments' rasterized pixels,
+    from the edge pixels directly (:func:`raster_segments`): DT3(x, i) =
+    min(truncate, min_e |x − e| + d·circ|i − bin(e)|) — what the truncated per-bin DT
+    followed by the orientation recursion gives. Equal to the tensor route up to float
+    rounding (float64 here, float32 there); for the few hundred query pixels of the
+    selection's backward cost it is ~20× cheaper than building the template's tensors.
+    """
+    x0, y0, x1, y1 = (int(v) for v in box)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty box {box}")
+    w, h = x1 - x0, y1 - y0
+    edge = np.asarray(edge_segs_px, np.float32).reshape(-1, 4) - np.float32([x0, y0, x0, y0])
+    ex, ey, start, ebin, pbox = raster_segments(edge, (h, w), n_bins)
+    q = np.asarray(query_px, np.float64).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float64)
+    qbins = direction_bin(np.arctan2(q[:, 3] - q[:, 1], q[:, 2] - q[:, 0]), n_bins)
+    x_major, slope, _ = _bin_geometry(n_bins)
+    costs, lengths = np.empty(len(q)), np.empty(len(q))
+    _direct_costs_kernel(ex, ey, start, ebin, pbox, q, np.asarray(qbins, np.int64), x_major, slope,
+                         w, h, n_bins, float(truncate_px), float(penalty_px_per_bin), costs, lengths)
     return costs, lengths
 
 

@@ -21,8 +21,10 @@ Matching cost (Liu et al.) read from the ROI's IDT3_V (:mod:`lampflow.chamfer`):
 Cost of a template = Σ over its projected segments of the IDT3 segment cost (two
 lookups each: O(segments), :func:`lampflow.chamfer.segment_costs`) / (template
 length · ``truncate_px``) ∈ [0, 1]; portions outside the ROI cost the maximum. All
-shifts of a template are evaluated in one vectorized call (Liu's early termination is
-unnecessary at these sizes and not used). This is ``fdcm_cost``.
+trials of a hypothesis (depths × views × pose sources) are projected together and all
+trials × shifts are costed in one numba call (:func:`lampflow.chamfer.shift_costs`;
+Liu's early termination is not used: an exact version of it measured 5 % faster on
+the demo frames, not worth a second kernel). This is ``fdcm_cost``.
 
 Two-way cost (``backward_weight`` w > 0): FDCM's cost goes from the template to the
 image only, so a template whose edges are (nearly) a subset of another model's image
@@ -31,7 +33,9 @@ model_4 lamps better than model_4's own, also at the ground-truth pose (0.23 vs 
 0.16 vs 0.23 …): model_4's louvres, tall frame and rods show no contrast in the
 frames. At each hypothesis' best FDCM pose the image → template cost is computed
 too (:func:`backward_cost`: the ROI's LSD segments near the projected template,
-looked up in the template's own DT3_V/IDT3_V), and ``cost = (1 − w)·fdcm_cost +
+looked up in the template's own DT3_V/IDT3_V — evaluated at those segments' pixels only,
+:func:`lampflow.chamfer.segment_costs_direct`, the same values as building the template's
+tensors up to float rounding), and ``cost = (1 − w)·fdcm_cost +
 w·backward_cost``. Measured on the 150 demo frames (cached candidates; blobs on a
 true lamp whose model had a kept hypothesis, n = 271): chosen = true model 82 % with
 w = 0 (the paper's FDCM), 86 % with w = 0.5, 84 % with w = 0.75; model_1/model_4
@@ -70,6 +74,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import cv2
 import numpy as np
 import pandas as pd
 import shapely
@@ -197,11 +202,87 @@ def backward_cost(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, region_
     r = int(np.ceil(tensors.truncate_px)) + 2  # DT exact on the image segments: box grown by the reach
     lo = np.floor(np.minimum(img[:, :2], img[:, 2:]).min(axis=0)).astype(int) - r
     hi = np.ceil(np.maximum(img[:, :2], img[:, 2:]).max(axis=0)).astype(int) + r + 1
-    T = chamfer.segment_tensors(segs_px, (lo[0], lo[1], hi[0], hi[1]), n_bins=tensors.n_bins,
-                                truncate_px=tensors.truncate_px,
-                                penalty_px_per_bin=tensors.penalty_px_per_bin, dt_mask=dt_mask)
-    costs, lengths = chamfer.segment_costs(T, img)
+    box = (lo[0], lo[1], hi[0], hi[1])
+    opts = dict(n_bins=tensors.n_bins, truncate_px=tensors.truncate_px,
+                penalty_px_per_bin=tensors.penalty_px_per_bin)
+    if chamfer._dist_mask(dt_mask) == cv2.DIST_MASK_PRECISE:
+        # exact Euclidean DT: evaluated at the image segments' pixels only (same values
+        # as the template's tensors up to float rounding, measured ≤ 4e-6 of the cost)
+        costs, lengths = chamfer.segment_costs_direct(segs_px, box, img, **opts)
+    else:
+        T = chamfer.segment_tensors(segs_px, box, dt_mask=dt_mask, **opts)
+        costs, lengths = chamfer.segment_costs(T, img)
     return chamfer.template_cost(costs, lengths, tensors.truncate_px)
+
+
+def project_camera_points(camera, pts_C: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame points → (N, 2) distorted px, OpenCV's model (``cv2.projectPoints``).
+
+    Written out for up to 8 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6]]) because
+    ``cv2.projectPoints`` always computes its Jacobian too (measured 2 ms per 12k points,
+    the selection's largest cost after the FDCM lookups); other models go to OpenCV.
+    Agrees with ``cv2.projectPoints`` to 1e-9 px (tests/test_selection.py).
+    """
+    pts_C = np.asarray(pts_C, np.float64).reshape(-1, 3)
+    d = np.asarray(camera.dist, np.float64).ravel()
+    if len(d) not in (0, 4, 5, 8):
+        uv, _ = cv2.projectPoints(pts_C.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), camera.K, camera.dist)
+        return uv.reshape(-1, 2)
+    k = np.zeros(8)
+    k[:len(d)] = d
+    z = pts_C[:, 2]
+    z = np.where(z != 0, 1.0 / np.where(z != 0, z, 1.0), 1.0)
+    x, y = pts_C[:, 0] * z, pts_C[:, 1] * z
+    r2 = x * x + y * y
+    r4, r6 = r2 * r2, r2 * r2 * r2
+    radial = (1 + k[0] * r2 + k[1] * r4 + k[4] * r6) / (1 + k[5] * r2 + k[6] * r4 + k[7] * r6)
+    a1, a2, a3 = 2 * x * y, r2 + 2 * x * x, r2 + 2 * y * y
+    xd = x * radial + k[2] * a1 + k[3] * a2
+    yd = y * radial + k[2] * a3 + k[3] * a1
+    K = camera.K
+    return np.c_[xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]]
+
+
+def project_templates(camera, poses: list, segments_O: list) -> list[np.ndarray]:
+    """:func:`lampflow.stages.tensors.project_template` of many (pose, segments) pairs at once:
+    the points are moved into the camera frame here, per distinct segment array all its
+    poses in one product, and projected together (:func:`project_camera_points`, OpenCV's
+    model). List of (S', 4) px with finite coordinates (segments with an end at or behind
+    z = 1 cm left out)."""
+    n = len(poses)
+    out: list = [None] * n
+    groups: dict[int, list[int]] = {}
+    for t, seg in enumerate(segments_O):  # trials sharing a view share its segment array
+        groups.setdefault(id(seg), []).append(t)
+    chunks, where, counts = [], [], []
+    for idx in groups.values():
+        seg = np.asarray(segments_O[idx[0]], np.float64).reshape(-1, 6)
+        if len(seg) == 0:
+            for t in idx:
+                out[t] = np.zeros((0, 4))
+            continue
+        R = np.stack([poses[t][:3, :3] for t in idx])            # (P, 3, 3)
+        tr = np.stack([poses[t][:3, 3] for t in idx])            # (P, 3)
+        pts = seg.reshape(1, -1, 3) @ R.transpose(0, 2, 1) + tr[:, None, :]  # (P, 2S, 3)
+        front = (pts[:, :, 2].reshape(len(idx), -1, 2) > 0.01).all(axis=2)     # (P, S)
+        if front.all():  # the usual case: every trial keeps every segment
+            chunks.append(pts.reshape(-1, 3))
+            where += idx
+            counts += [len(seg)] * len(idx)
+            continue
+        for q, t in enumerate(idx):
+            chunks.append(pts[q].reshape(-1, 2, 3)[front[q]].reshape(-1, 3))
+            where.append(t)
+            counts.append(int(front[q].sum()))
+    if chunks:
+        uv = project_camera_points(camera, np.concatenate(chunks)).reshape(-1, 4)
+        finite = np.isfinite(uv).all(axis=1)
+        all_finite = bool(finite.all())
+        o = 0
+        for t, c in zip(where, counts):
+            out[t] = uv[o:o + c] if all_finite else uv[o:o + c][finite[o:o + c]]
+            o += c
+    return out
 
 
 def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts: np.ndarray) -> np.ndarray:
@@ -220,35 +301,53 @@ def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts
 
 def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors: chamfer.DistanceTensors,
                         view_neighbours: int, shifts: np.ndarray,
-                        depth_scales=(1.0,), emitter_interior_px: float = -1.0) -> dict[str, Any] | None:
+                        depth_scales=(1.0,), emitter_interior_px: float = -1.0,
+                        view_segments: dict | None = None) -> dict[str, Any] | None:
     """Best (cost, view, pose source, depth scale, shift, pose) of one hypothesis.
 
     Searched: ``depth_scales`` (factors on the PnP translation) × the ``view_neighbours``
     nearest views × (PnP rotation | rotation turned onto the view) × image ``shifts``.
     ``emitter_interior_px`` ≥ 0: template segments inside the projected emitter by
     this margin are not scored (:func:`emitter_interior`); < 0: every segment is.
+    ``view_segments``: {view: (S, 6) segments} of this model, filled and reused across
+    the hypotheses of a frame (the template DB is read once per view).
+    All trials are projected in one call (:func:`project_templates`) and all trials ×
+    shifts are costed in one numba call (:func:`lampflow.chamfer.shift_costs`).
     """
     emitter = np.asarray(db_model["emitter_corners"], float) if emitter_interior_px >= 0 else None
     views, _ = nearest_views(db_model, T_C_O, k=max(int(view_neighbours), 1))
     dirs = np.asarray(db_model["view_dir_O"], float)
+    view_segs = view_segments if view_segments is not None else {}
+    # the line of sight does not change with the depth scale: turn once per view
+    turned = {int(v): turn_to_view(T_C_O, dirs[v])[:3, :3] for v in views}
     trials = []
     for f in depth_scales:
         Tf = np.array(T_C_O, float, copy=True)
         Tf[:3, 3] *= float(f)  # along the viewing ray: same image centre, other scale
         for v in views:
+            Tv = Tf.copy()
+            Tv[:3, :3] = turned[int(v)]
             trials.append(("pnp", int(v), float(f), Tf))
-            trials.append(("view", int(v), float(f), turn_to_view(Tf, dirs[v])))
-    found, n_eval = [], 0
-    for source, v, f, T in trials:
-        segs = project_template(camera, T, view_slice(db_model, v, "segments"))
-        segs = segs[np.isfinite(segs).all(axis=1)]
-        if emitter is not None:
-            segs = segs[~emitter_interior(camera, T, emitter, segs, emitter_interior_px)]
-        c = template_costs(tensors, segs, shifts)
-        n_eval += len(shifts)
-        if not np.isfinite(c).any():
+            trials.append(("view", int(v), float(f), Tv))
+    segs_O = []
+    for _, v, _, _ in trials:
+        if v not in view_segs:
+            view_segs[v] = np.asarray(view_slice(db_model, v, "segments"), np.float64).reshape(-1, 6)
+        segs_O.append(view_segs[v])
+    projected = project_templates(camera, [T for *_, T in trials], segs_O)
+    if emitter is not None:
+        projected = [sg[~emitter_interior(camera, T, emitter, sg, emitter_interior_px)]
+                     for sg, (*_, T) in zip(projected, trials)]
+    starts = np.concatenate([[0], np.cumsum([len(sg) for sg in projected])]).astype(np.int64)
+    allsegs = np.concatenate(projected) if starts[-1] else np.zeros((0, 4))
+    # every trial × shift in one numba call (chamfer.shift_costs)
+    cost = chamfer.shift_costs(tensors, allsegs, starts, shifts)
+    found, n_eval = [], len(trials) * len(shifts)
+    finite = np.isfinite(cost)
+    best_k = np.argmin(np.where(finite, cost, np.inf), axis=1)  # = nanargmin per trial
+    for (source, v, f, T), c, ok, k in zip(trials, cost, finite.any(axis=1), best_k.tolist()):
+        if not ok:
             continue
-        k = int(np.nanargmin(c))
         found.append({"cost": float(c[k]), "view_id": v, "pose_source": source, "depth_scale": f,
                       "du_px": float(shifts[k, 0]), "dv_px": float(shifts[k, 1]),
                       "T": shifted_pose(T, shifts[k, 0], shifts[k, 1], camera)})
@@ -257,6 +356,14 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
     found.sort(key=lambda r: r["cost"])  # stable: ties keep the trial order
     best = dict(found[0], n_evaluated=n_eval, alternatives=found)
     return best
+
+
+class _Row(dict):
+    """A hypothesis row: attribute access and ``_asdict`` like the namedtuple it replaces."""
+    __getattr__ = dict.__getitem__
+
+    def _asdict(self):
+        return self
 
 
 def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: pd.DataFrame,
@@ -284,13 +391,20 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
     depth_scales = depth_grid(float(p["depth_search_frac"]), int(p["depth_search_steps"]))
     dropped = {int(k): v for k, v in tensors.attrs.get("", {}).get("dropped", {}).items()}
     hyp_roi = {}
-    for r in rois.itertuples(index=False):
-        for h in json.loads(r.hyp_ids):
-            hyp_roi[int(h)] = int(r.roi_id)
+    for rid_, hyps_ in zip(rois["roi_id"].tolist(), rois["hyp_ids"].tolist()):
+        for h in json.loads(hyps_):
+            hyp_roi[int(h)] = int(rid_)
     w_back, emitter_px = float(p["backward_weight"]), float(p["emitter_interior_px"])
     cache: dict[int, chamfer.DistanceTensors] = {}
+    view_segments: dict[str, dict] = {}  # model → {view: segments}, read once per frame
     best: dict[tuple[int, str], dict] = {}
-    for row in kept_hypotheses(candidates).itertuples(index=False):
+    kept = kept_hypotheses(candidates)
+    # plain rows (itertuples builds a namedtuple class per call: ms per frame)
+    kept_rows = [dict(zip(("blob_id", "model_id", "hyp_id", *POSE_COLUMNS), vals)) for vals in
+                 zip(*(kept[c].tolist() for c in ("blob_id", "model_id", "hyp_id", *POSE_COLUMNS)))]
+    subtrees: dict[str, ArrayTree] = {}
+    for row in kept_rows:
+        row = _Row(row)
         key, hyp = (int(row.blob_id), str(row.model_id)), int(row.hyp_id)
         entry = best.setdefault(key, {"cost": np.nan, "hyp_id": hyp, "reason": "", "n_evaluated": 0})
         if hyp not in hyp_roi:
@@ -299,10 +413,13 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
             continue
         rid = hyp_roi[hyp]
         if rid not in cache:
-            cache[rid] = roi_tensors(tensors, rid)
-        res = evaluate_hypothesis(camera, pose_from_row(row._asdict()), templates.subtree(f"models/{row.model_id}"),
+            cache[rid] = roi_tensors(tensors, rid, smooth=False, dt3=False)  # IDT3 is all it reads
+        if row.model_id not in subtrees:
+            subtrees[row.model_id] = templates.subtree(f"models/{row.model_id}")
+        res = evaluate_hypothesis(camera, pose_from_row(row._asdict()), subtrees[row.model_id],
                                   cache[rid], int(p["view_neighbours"]), shifts, depth_scales,
-                                  float(p["emitter_interior_px"]))
+                                  float(p["emitter_interior_px"]),
+                                  view_segments.setdefault(str(row.model_id), {}))
         if res is None:
             if not np.isfinite(entry["cost"]):
                 entry["reason"] = "empty_template"
@@ -311,7 +428,7 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         res["fdcm_cost"] = res["cost"]
         res["backward_cost"] = np.nan
         if w_back > 0:  # re-rank the best poses of the best trials by the two-way cost
-            db_model = templates.subtree(f"models/{row.model_id}")
+            db_model = subtrees[row.model_id]
             scored = []
             for alt in alternatives[:max(int(p["backward_candidates"]), 1)]:
                 segs = project_template(camera, alt["T"], view_slice(db_model, alt["view_id"], "segments"))
@@ -339,17 +456,17 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
                      "du_px": e.get("du_px", np.nan), "dv_px": e.get("dv_px", np.nan),
                      **(pose_to_row(e["T"]) if "T" in e else nan_pose),
                      "n_evaluated": e["n_evaluated"], "reason": e["reason"]})
-    df = pd.DataFrame(rows, columns=[c for c in COLUMNS if c not in ("rank", "chosen")])
-    if len(df):
-        df["_c"] = df["cost"].fillna(np.inf)
-        df = df.sort_values(["blob_id", "_c", "model_id"], kind="stable").drop(columns="_c")
-        df["rank"] = df.groupby("blob_id").cumcount()
-        df["chosen"] = (df["rank"] == 0) & np.isfinite(df["cost"])
-    else:
-        df["rank"], df["chosen"] = pd.Series(dtype="int64"), pd.Series(dtype="bool")
-    df = df[COLUMNS].reset_index(drop=True)
+    # sort (blob, cost with NaN last, model), stable, then rank within the blob — in
+    # Python: the pandas sort/groupby/astype chain cost ~10 ms per frame for a few rows
+    rows.sort(key=lambda r: (r["blob_id"], r["cost"] if np.isfinite(r["cost"]) else np.inf, r["model_id"]))
+    prev = None
+    for r in rows:
+        r["rank"] = r_ = 0 if r["blob_id"] != prev else r_ + 1
+        prev = r["blob_id"]
+        r["chosen"] = r_ == 0 and bool(np.isfinite(r["cost"]))
     ints = ["blob_id", "hyp_id", "view_id", "n_evaluated", "rank"]
     floats = ["cost", "fdcm_cost", "backward_cost", "depth_scale", "du_px", "dv_px"] + list(POSE_COLUMNS)
-    return {"selection": df.astype({**{c: "int64" for c in ints}, **{c: "float64" for c in floats},
-                                    "model_id": "str", "pose_source": "str", "reason": "str",
-                                    "chosen": "bool"})}
+    types = {**{c: np.int64 for c in ints}, **{c: np.float64 for c in floats}, "chosen": np.bool_}
+    cols = {c: (np.array([r[c] for r in rows], dtype=types[c]) if c in types
+                else pd.array([str(r[c]) for r in rows], dtype="str")) for c in COLUMNS}
+    return {"selection": pd.DataFrame(cols, columns=COLUMNS)}

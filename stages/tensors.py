@@ -37,15 +37,30 @@ x0, y0, x1, y1  int    box in frame px, x1/y1 exclusive; tensor index [:, v-y0, 
 blob_ids        str    JSON list of the candidate blob ids it serves
 hyp_ids         str    JSON list of the kept hypothesis ids it serves (extra column)
 n_segments      int    LSD segments found in the ROI
-edge_ms …       float  sub-step times (ms): edge, dist, rec, integ, smth, total — Table 3
-bytes_*         int    bytes of dt3, idt3, dt3_smooth (float32) — Table 4
+edge_ms …       float  sub-step times (ms): edge, dist, rec, integ, smth, total — Table 3;
+                       ``integ_ms`` is 0 (IDT3 is integrated by the reader, below) and
+                       ``smth_ms`` is the pass that smooths and converts for storage
+bytes_*         int    bytes of dt3, idt3, dt3_smooth as float32 tensors in memory — Table 4
 =============== ====== ====================================================================
 
-``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) float32 px, ``roi_{i}/idt3``
-(N,h,w) float32 px² (same shape: IDT3 of bin i at a pixel integrates along bin i's
-rasterized line up to and including that pixel, from where the line enters the ROI),
-``roi_{i}/dt3_smooth`` (N,h,w) float32, ``roi_{i}/segments`` (S,4) float32 — the ROI's LSD
-segments (x0,y0,x1,y1) in frame px (the selection's image → template term); attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
+``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) **float16** px (DT3 ≤ ``truncate_px``
+= 30: float16 keeps it within 2^-11 relative, ≤ 0.008 px at 16–30 px, ≤ 0.0005 px below
+1 px), ``roi_{i}/dt3_smooth`` (N,h,w) float32 px (``store_smooth: float16`` stores it
+float16 too), ``roi_{i}/segments`` (S,4) float32 — the ROI's LSD segments (x0,y0,x1,y1) in
+frame px (the selection's image → template term). IDT3 is **not stored**: it is the
+directional integral of DT3, recomputed by :func:`roi_tensors` from the stored DT3 in a
+few ms per ROI (:func:`lampflow.chamfer.integral_images` reads the float16 directly;
+IDT3 of bin i at a pixel integrates along bin i's rasterized line up to and including
+that pixel, from where the line enters the ROI). Measured on 10 demo frames
+(/tmp/h2/storage.py, ``lampflow.cache.write_zarr``): 16.6 MB per frame on disk with
+float32 DT3 + IDT3 + smoothed DT3, 2.9 MB now (2.2 MB with ``store_smooth: float16``).
+Readers that index the arrays directly (refinement: ``dt3_smooth``) get px as before;
+``np.asarray(a, np.float32)`` of the float16 DT3 is exact. The selection's costs from the
+float16 DT3 differ from float32 ones by ≤ 7e-6 ([0, 1] units) on the demo frames, with
+the same chosen model, view, shift and depth for every blob. Refinement (D2CO) is
+sensitive to any change of its tensor (±1e-5 px of noise moved non-converged poses by
+up to 6 cm on the demo frames), which is why its ``dt3_smooth`` stays float32 by default.
+attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
 ``origin`` [x0,y0], ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``; root attrs:
 ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``dt_mask``, ``orientation`` (the convention,
 in words), ``dropped`` ({hyp_id: reason}).
@@ -53,6 +68,7 @@ in words), ``dropped`` ({hyp_id: reason}).
 from __future__ import annotations
 
 import json
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -74,11 +90,18 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "view_neighbours": 4,
     "merge_rois": "auto",
     "parallel_rois": 2,
+    "store_smooth": "float32",
 }
 
 ROI_COLUMNS = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments",
                "edge_ms", "dist_ms", "rec_ms", "integ_ms", "smth_ms", "total_ms",
                "bytes_dt3", "bytes_idt3", "bytes_smooth"]
+
+#: dtype of the stored DT3 and smoothed DT3 (px, truncated at ``truncate_px`` = 30: float16
+#: keeps them to 2^-11 relative, ≤ 0.008 px at 16–30 px and ≤ 0.0005 px below 1 px, and a
+#: reader's ``np.asarray(a, np.float32)`` gets px as before). Measured on the demo frames:
+#: chosen models and poses unchanged (stages/selection.py, /tmp/h2 notes), 4× fewer bytes.
+STORE_DTYPE = np.float16  # what chamfer.float16_tensors writes
 
 ORIENTATION = ("index i = floor(theta*N/pi) of the edge DIRECTION angle theta in [0, pi), "
                "image frame (x right, y down); normals: theta = phi - pi/2")
@@ -229,14 +252,40 @@ def tensor_options(params: dict) -> dict:
             "min_segment_px": float(p["min_segment_px"])}
 
 
+def _stored_tensors(frame: np.ndarray, box, opts: dict, smooth_dtype: str = "float16") -> chamfer.DistanceTensors:
+    """The arrays the stage stores: DT3 and smoothed DT3 as float16, no IDT3.
+
+    :func:`lampflow.chamfer.build_tensors` up to DT3, then one pass that writes the float16
+    DT3 and the float16 smoothed DT3 (:func:`lampflow.chamfer.float16_tensors`, the same
+    bits as smoothing in float32 and casting); that pass is the ``smth`` time.
+    """
+    T = chamfer.build_tensors(frame, box, **opts, smooth=False, integral=False)
+    t, c = time.perf_counter(), time.thread_time()
+    T.dt3, T.dt3_smooth = chamfer.float16_tensors(T.dt3, smooth_float32=smooth_dtype == "float32")
+    T.timings_ms["smth"] = 1e3 * (time.perf_counter() - t)
+    T.cpu_ms["smth"] = 1e3 * (time.thread_time() - c)
+    T.timings_ms["total"] += T.timings_ms["smth"]
+    T.cpu_ms["total"] += T.cpu_ms["smth"]
+    return T
+
+
 def build_roi_tensors(frame: np.ndarray, boxes: list[tuple], params: dict,
-                      workers: int = 1) -> list[chamfer.DistanceTensors]:
-    """:func:`lampflow.chamfer.build_tensors` of each box, in a thread pool of ``workers``."""
+                      workers: int = 1, stored: bool = False) -> list[chamfer.DistanceTensors]:
+    """:func:`lampflow.chamfer.build_tensors` of each box, in a thread pool of ``workers``.
+
+    ``stored=True``: what the stage stores instead (:func:`_stored_tensors`: float16 DT3 and
+    smoothed DT3, ``idt3`` None — :func:`roi_tensors` integrates the stored DT3).
+    """
     opts = tensor_options(params)
+    sd = str((params or {}).get("store_smooth", DEFAULT_PARAMS["store_smooth"]))
+    if sd not in ("float16", "float32"):
+        raise ValueError(f"store_smooth must be float16 or float32, not {sd!r}")
+    one = ((lambda b: _stored_tensors(frame, b, opts, sd)) if stored
+           else (lambda b: chamfer.build_tensors(frame, b, **opts)))
     if workers <= 1 or len(boxes) <= 1:
-        return [chamfer.build_tensors(frame, b, **opts) for b in boxes]
+        return [one(b) for b in boxes]
     with ThreadPoolExecutor(max_workers=int(workers)) as pool:  # kernels release the GIL
-        return list(pool.map(lambda b: chamfer.build_tensors(frame, b, **opts), boxes))
+        return list(pool.map(one, boxes))
 
 
 def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templates: ArrayTree,
@@ -252,7 +301,7 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     params : ``n_bins``, ``truncate_px`` (px), ``penalty_px_per_bin`` (px per bin),
         ``dt_mask``, ``min_segment_px`` (px), ``roi_margin_px`` (px),
         ``view_neighbours`` (views), ``merge_rois`` (auto|never|always),
-        ``parallel_rois`` (threads).
+        ``parallel_rois`` (threads), ``store_smooth`` (float32|float16: stored dt3_smooth).
 
     Returns
     -------
@@ -260,7 +309,7 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     """
     p = {**DEFAULT_PARAMS, **(params or {})}
     rois, dropped = plan_rois(camera, candidates, templates, p)
-    results = build_roi_tensors(frame, [r["box"] for r in rois], p, int(p["parallel_rois"]))
+    results = build_roi_tensors(frame, [r["box"] for r in rois], p, int(p["parallel_rois"]), stored=True)
     tree = ArrayTree()
     tree.attrs[""] = to_jsonable({"n_bins": int(p["n_bins"]), "truncate_px": float(p["truncate_px"]),
                                   "penalty_px_per_bin": float(p["penalty_px_per_bin"]),
@@ -269,15 +318,15 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     rows = []
     for i, (roi, T) in enumerate(zip(rois, results)):
         g = f"roi_{i}"
-        tree[f"{g}/dt3"] = T.dt3
-        tree[f"{g}/idt3"] = T.idt3
+        tree[f"{g}/dt3"] = T.dt3            # float16 (STORE_DTYPE)
         tree[f"{g}/dt3_smooth"] = T.dt3_smooth
         tree[f"{g}/segments"] = np.asarray(T.segments, np.float32).reshape(-1, 4)
         tree.attrs[g] = to_jsonable({"box": list(T.box), "origin": list(T.origin), "n_bins": T.n_bins,
                                      "truncate_px": T.truncate_px,
                                      "penalty_px_per_bin": T.penalty_px_per_bin})
         x0, y0, x1, y1 = T.box
-        tm, nb = T.timings_ms, T.nbytes
+        tm = T.timings_ms
+        nb = {k: int(T.dt3.size) * 4 for k in ("dt3", "idt3", "smooth")}  # float32 in memory (Table 4)
         rows.append({"roi_id": i, "x0": x0, "y0": y0, "x1": x1, "y1": y1,
                      "blob_ids": json.dumps(roi["blob_ids"]), "hyp_ids": json.dumps(roi["hyp_ids"]),
                      "n_segments": int(len(T.segments)),
@@ -290,13 +339,23 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     return {"rois": df, "tensors": tree}
 
 
-def roi_tensors(tensors: ArrayTree, roi_id: int) -> chamfer.DistanceTensors:
-    """Rebuild the :class:`lampflow.chamfer.DistanceTensors` of ``roi_{roi_id}`` from the artifact."""
+def roi_tensors(tensors: ArrayTree, roi_id: int, smooth: bool = True, dt3: bool = True) -> chamfer.DistanceTensors:
+    """Rebuild the :class:`lampflow.chamfer.DistanceTensors` of ``roi_{roi_id}`` from the artifact.
+
+    Arrays come back float32 (stored float16, decoded exactly). IDT3 is integrated here
+    from the stored DT3 (:func:`lampflow.chamfer.integral_images`, reading the float16
+    directly) unless the artifact holds ``idt3`` (older artifacts did). ``smooth=False`` /
+    ``dt3=False`` leave ``dt3_smooth`` / ``dt3`` None (the selection reads IDT3 only).
+    """
     g = f"roi_{int(roi_id)}"
     a = tensors.attrs.get(g, {})
+    stored = np.asarray(tensors[f"{g}/dt3"])
+    idt3 = (np.asarray(tensors[f"{g}/idt3"], np.float32) if f"{g}/idt3" in tensors
+            else chamfer.integral_images(stored))
     return chamfer.DistanceTensors(
-        dt3=np.asarray(tensors[f"{g}/dt3"]), idt3=np.asarray(tensors[f"{g}/idt3"]),
-        dt3_smooth=np.asarray(tensors[f"{g}/dt3_smooth"]) if f"{g}/dt3_smooth" in tensors else None,
+        dt3=np.ascontiguousarray(stored, dtype=np.float32) if dt3 else None, idt3=idt3,
+        dt3_smooth=(np.asarray(tensors[f"{g}/dt3_smooth"], np.float32)
+                    if smooth and f"{g}/dt3_smooth" in tensors else None),
         origin=tuple(int(v) for v in a["origin"]), truncate_px=float(a["truncate_px"]),
         penalty_px_per_bin=float(a["penalty_px_per_bin"]),
         segments=(np.asarray(tensors[f"{g}/segments"], np.float32).reshape(-1, 4)

@@ -199,3 +199,88 @@ def test_segment_tensors_equal_build_tensors_on_its_segments_and_ignore_far_segm
     assert sub.origin == (40, 30) and sub.dt3.shape == (60, 80, 110)
     r = 32
     np.testing.assert_array_equal(sub.dt3[:, r:80 - r, r:110 - r], full.dt3[:, 30 + r:110 - r, 40 + r:150 - r])
+
+
+def _random_segments(rng, n, lo, hi, max_len):
+    p = rng.uniform(lo, hi, (n, 2))
+    ang = rng.uniform(-math.pi, math.pi, n)
+    L = rng.uniform(0, max_len, n)
+    return np.c_[p, p + L[:, None] * np.c_[np.cos(ang), np.sin(ang)]]
+
+
+@pytest.mark.parametrize("shifts", [[(0, 0), (2, -4), (-6, 6), (4, 0)], [(0.5, -1.25), (3.7, 2.2)]])
+def test_shift_costs_equal_segment_costs_of_each_shifted_template(shifts):
+    # the selection's one-call search (integer-shift and general kernels) against
+    # segment_costs + template_cost of every template at every shift
+    rng = np.random.default_rng(11)
+    n, h, w, trunc = 60, 70, 90, 30.0
+    dt3 = ch.orientation_recursion((rng.random((n, h, w)) * trunc).astype(np.float32), 0.5)
+    T = (ch.integral_images(dt3), (300, 200), trunc)
+    temps = [_random_segments(rng, int(rng.integers(0, 30)), [290, 190], [400, 280], 40) for _ in range(7)]
+    temps[3] = np.zeros((0, 4))  # a template with no segment: NaN everywhere
+    starts = np.r_[0, np.cumsum([len(t) for t in temps])]
+    shifts = np.array(shifts, float)
+    got = ch.shift_costs(T, np.concatenate(temps), starts, shifts)
+    assert got.shape == (len(temps), len(shifts)) and np.isnan(got[3]).all()
+    for t, segs in enumerate(temps):
+        for j, (du, dv) in enumerate(shifts):
+            if len(segs) == 0:
+                continue
+            c, L = ch.segment_costs(T, segs + [du, dv, du, dv])
+            assert got[t, j] == pytest.approx(ch.template_cost(c, L, trunc), rel=1e-12, abs=1e-12)
+    if np.array_equal(shifts, np.round(shifts)):
+        general = ch.shift_costs(T, np.concatenate(temps), starts, shifts, integer_path=False)
+        np.testing.assert_allclose(got, general, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("d", [0.5, 0.314, 1.7])
+def test_direct_segment_costs_equal_the_tensor_route(d):
+    # the selection's backward cost evaluates DT3 at the query pixels only; it must equal
+    # segment_costs on segment_tensors (exact Euclidean DT), up to float32 rounding there
+    rng = np.random.default_rng(int(d * 1000))
+    for trial in range(6):
+        edges = _random_segments(rng, int(rng.integers(1, 120)), -20, 200, 50)
+        query = _random_segments(rng, int(rng.integers(1, 60)), -10, 190, 70)
+        box = (int(rng.integers(-30, 5)), int(rng.integers(-30, 5)), int(rng.integers(140, 230)), int(rng.integers(140, 230)))
+        ref = ch.segment_tensors(edges, box, penalty_px_per_bin=d)
+        c0, l0 = ch.segment_costs(ref, query)
+        c1, l1 = ch.segment_costs_direct(edges, box, query, penalty_px_per_bin=d)
+        np.testing.assert_array_equal(l1, l0)
+        err = np.abs(c1 - c0) / (30.0 * np.maximum(l0, 1.0))  # per px of segment, in units of the truncation
+        assert err.max(initial=0.0) < 1e-5, (trial, err.max())
+    # edge pixels are those edge_windows draws: a bin's pixels, all segments of it
+    segs = _random_segments(rng, 40, 0, 100, 30).astype(np.float32)
+    ex, ey, start, gbin, pbox = ch.raster_segments(segs, (100, 100), 60)
+    wins = ch.edge_windows(segs, (100, 100), 60, 30.0)
+    ref = {(b, int(y) + y0, int(x) + x0) for b, (x0, y0, _, _), win in wins for y, x in zip(*np.nonzero(win == 0))}
+    got = {(int(gbin[g]), int(ey[p]), int(ex[p])) for g in range(len(gbin)) for p in range(start[g], start[g + 1])}
+    assert got == ref
+    assert all((pbox[g, 0] <= ex[start[g]:start[g + 1]]).all() and (ex[start[g]:start[g + 1]] <= pbox[g, 2]).all()
+               for g in range(len(gbin)))
+
+
+def test_float16_storage_conversions_are_exact():
+    rng = np.random.default_rng(5)
+    dt3 = ch.orientation_recursion((rng.random((60, 23, 31)) * 30).astype(np.float32), 0.5)
+    dt3[:, 0, :5] = [0.0, 30.0, 6.1e-5, 3e-6, 29.99]  # zero, truncation, subnormal halves
+    d16, s16 = ch.float16_tensors(dt3)
+    assert d16.dtype == s16.dtype == np.float16
+    np.testing.assert_array_equal(d16.view(np.uint16), dt3.astype(np.float16).view(np.uint16))
+    np.testing.assert_array_equal(s16.view(np.uint16), ch.smooth_orientation(dt3).astype(np.float16).view(np.uint16))
+    d16b, s32 = ch.float16_tensors(dt3, smooth_float32=True)
+    np.testing.assert_array_equal(d16b.view(np.uint16), d16.view(np.uint16))
+    assert s32.dtype == np.float32
+    np.testing.assert_array_equal(s32, ch.smooth_orientation(dt3))
+    # every 97th float32 bit pattern (not NaN) rounds as numpy rounds
+    u = np.arange(3, 1 << 32, 9973, dtype=np.uint64).astype(np.uint32)
+    f = u.view(np.float32)
+    f = f[~np.isnan(f)]
+    with np.errstate(over="ignore"):
+        ref = f.astype(np.float16)
+    out = np.empty((3, len(f)), np.uint16)
+    row = np.empty(len(f), np.float32)
+    ch._smooth_f16_kernel(np.ascontiguousarray(np.stack([f, f, f])).view(np.uint32), row, row.view(np.uint32),
+                          out, np.empty((3, len(f)), np.uint16))
+    np.testing.assert_array_equal(out[1], ref.view(np.uint16))
+    # IDT3 of the stored float16 DT3 = IDT3 of its float32 values
+    np.testing.assert_array_equal(ch.integral_images(d16), ch.integral_images(d16.astype(np.float32)))

@@ -1,4 +1,6 @@
 """Tests of stages/selection.py: FDCM model selection on rendered frames of known lamps."""
+import json
+
 import cv2
 import numpy as np
 import pandas as pd
@@ -129,3 +131,51 @@ def test_emitter_interior_marks_only_segments_across_the_emitter(catalogue):
     got = sstage.emitter_interior(CAMERA, T, em, uv, 2.0)
     assert got.tolist() == [True, False, False, True]
     assert not sstage.emitter_interior(CAMERA, T, em, uv, 1e4).any()   # margin wider than the emitter
+
+
+def test_one_call_search_equals_trial_by_trial_search(catalogue, templates):
+    # evaluate_hypothesis projects all trials at once and costs all trials × shifts in
+    # one numba call; the reference projects each trial with project_template and costs
+    # it with template_costs (segment_costs), as the stage did before
+    from lampflow.stages.tensors import project_template, roi_tensors
+    from lampflow.templatedb import nearest_views, view_slice
+    T_true = lamp_pose(VIEWS[1])
+    img = render_lamps([(catalogue.models["model_2"], T_true)])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    tens = compute_tensors(img, CAMERA, cand, templates, {})
+    R = roi_tensors(tens["tensors"], 0, smooth=False, dt3=False)
+    hyp_ids = set(json.loads(tens["rois"].hyp_ids.iloc[0]))
+    rows = cand[cand.hyp_id.isin(hyp_ids)]
+    assert len(rows)
+    shifts, depths = sstage.translation_grid(6, 2), sstage.depth_grid(0.1, 2)
+    for _, row in rows.iterrows():
+        T0 = pose_from_row(row)
+        db = templates.subtree(f"models/{row.model_id}")
+        got = sstage.evaluate_hypothesis(CAMERA, T0, db, R, 4, shifts, depths)
+        ref = []
+        views, _ = nearest_views(db, T0, k=4)
+        for f in depths:
+            Tf = T0.copy()
+            Tf[:3, 3] *= f
+            for v in views:
+                for src, T in (("pnp", Tf), ("view", sstage.turn_to_view(Tf, np.asarray(db["view_dir_O"])[v]))):
+                    segs = project_template(CAMERA, T, view_slice(db, int(v), "segments"))
+                    c = sstage.template_costs(R, segs[np.isfinite(segs).all(axis=1)], shifts)
+                    if np.isfinite(c).any():
+                        ref.append((float(np.nanmin(c)), int(v), src, float(f)))
+        assert len(got["alternatives"]) == len(ref)
+        for a, (c, v, src, f) in zip(sorted(got["alternatives"], key=lambda r: (r["depth_scale"], r["view_id"], r["pose_source"])),
+                                     sorted(ref, key=lambda r: (r[3], r[1], r[2]))):
+            assert (a["view_id"], a["pose_source"], a["depth_scale"]) == (v, src, f)
+            assert a["cost"] == pytest.approx(c, rel=1e-9, abs=1e-12)
+        assert got["cost"] == pytest.approx(min(r[0] for r in ref), rel=1e-9)
+
+
+def test_projection_without_jacobian_equals_opencv():
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-2, 2, (500, 2)), rng.uniform(0.3, 8, 500)]
+    for dist in (np.zeros(5), np.array([-0.06, 0.012, 4e-4, -3e-4, 0.001]),
+                 np.array([-0.2, 0.05, 1e-3, 2e-3, -0.01, 0.1, -0.02, 0.003]), np.zeros(4)):
+        cam = type(CAMERA)(K=CAMERA.K, width=CAMERA.width, height=CAMERA.height, dist=dist)
+        ref = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)[0].reshape(-1, 2)
+        np.testing.assert_allclose(sstage.project_camera_points(cam, pts), ref, rtol=0, atol=1e-9)

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lampflow import render
+from lampflow import chamfer, render
 from lampflow.camera import Camera
 from lampflow.catalogue import load_catalogue
 from lampflow.transforms import invert, make_pose, pose_to_row
@@ -105,10 +105,11 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
     for r in rois.itertuples():
         g = f"roi_{r.roi_id}"
         shape = (60, r.y1 - r.y0, r.x1 - r.x0)
-        assert tree[f"{g}/dt3"].shape == shape and tree[f"{g}/idt3"].shape == shape
-        assert tree[f"{g}/dt3_smooth"].shape == shape and tree[f"{g}/dt3"].dtype == np.float32
+        assert tree[f"{g}/dt3"].shape == shape and f"{g}/idt3" not in tree  # IDT3: the reader integrates
+        assert tree[f"{g}/dt3_smooth"].shape == shape
+        assert tree[f"{g}/dt3"].dtype == np.float16 and tree[f"{g}/dt3_smooth"].dtype == np.float32
         assert tree.attrs[g]["box"] == [r.x0, r.y0, r.x1, r.y1]
-        assert r.bytes_dt3 == tree[f"{g}/dt3"].nbytes and r.n_segments > 4
+        assert r.bytes_dt3 == 4 * tree[f"{g}/dt3"].size and r.n_segments > 4  # float32 in memory (Table 4)
         assert r.total_ms >= r.edge_ms + r.dist_ms + r.rec_ms + r.integ_ms + r.smth_ms - 1e-6
         assert 0 <= tree[f"{g}/dt3"].min() and tree[f"{g}/dt3"].max() <= 30.0
         seg = tree[f"{g}/segments"]  # the ROI's LSD segments, frame px, inside the box
@@ -117,13 +118,41 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         assert (seg[:, 1::2] >= r.y0 - 1).all() and (seg[:, 1::2] <= r.y1).all()
         back = tstage.roi_tensors(tree, r.roi_id)
         np.testing.assert_array_equal(back.segments, seg)
+        # stored = float16 of the float32 tensors build_tensors computes; the reader gets
+        # float32 back and an IDT3 integrated from the stored DT3
+        ref = chamfer.build_tensors(img, (r.x0, r.y0, r.x1, r.y1), **tstage.tensor_options({}))
+        np.testing.assert_array_equal(tree[f"{g}/dt3"], ref.dt3.astype(np.float16))
+        np.testing.assert_array_equal(tree[f"{g}/dt3_smooth"], ref.dt3_smooth)  # refinement's input: exact
+        assert back.dt3.dtype == back.idt3.dtype == back.dt3_smooth.dtype == np.float32
+        np.testing.assert_array_equal(back.idt3, chamfer.integral_images(back.dt3))
+        assert np.abs(back.dt3 - ref.dt3).max() <= 30.0 * 2.0 ** -11  # float16: half an ulp at 16-32 px
+        # IDT3 sums along lines of <= max(h, w) px: the rounding errors add up at most that often
+        assert np.abs(back.idt3 - ref.idt3).max() <= max(shape[1:]) * 30.0 * 2.0 ** -11
+        ids = tstage.roi_tensors(tree, r.roi_id, smooth=False, dt3=False)
+        assert ids.dt3 is None and ids.dt3_smooth is None and ids.box == back.box
+        np.testing.assert_array_equal(ids.idt3, back.idt3)
+
+
+def test_smoothed_tensor_can_be_stored_float16(catalogue, templates, two_lamp_frame):
+    img, cand, _ = two_lamp_frame
+    a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})["tensors"]
+    b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float16"})["tensors"]
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if k.endswith("dt3_smooth"):
+            assert b[k].dtype == np.float16
+            np.testing.assert_array_equal(b[k], a[k].astype(np.float16))
+        else:
+            np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(ValueError):
+        tstage.compute_tensors(img, CAMERA, cand, templates, {"store_smooth": "int8"})
 
 
 def test_parallel_rois_give_identical_tensors(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
     a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
     b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 2})
-    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 8  # 2 ROIs × 4 arrays
+    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6  # 2 ROIs × (dt3, dt3_smooth, segments)
     for k in a["tensors"]:
         np.testing.assert_array_equal(a["tensors"][k], b["tensors"][k])
     cols = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments"]
