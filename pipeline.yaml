@@ -48,6 +48,8 @@ stages:
       frame: source.frame
       camera: source.camera
       catalogue: source.catalogue
+      frame_poses: source.frame_poses   # this frame's T_W_D: world-tilt filter, gravity-constrained PnP (stages/candidates.py)
+      extrinsic: source.extrinsic
     outputs:
       candidates: parquet
     params:
@@ -58,13 +60,24 @@ stages:
       require_peak: true        # a contour needs a saturated core (>= max(T_P, peak_min_level)) to get hypotheses (stages/candidates.py)
       peak_min_level: 230       # grey level floor of that core
       opening_kernel: 3         # px, elliptic structuring element of the opening
+      thin_max_width_px: 6.0    # px; saturated components this thin (minAreaRect) ...
+      thin_min_aspect: 4.0      # ... and this elongated are kept whole by the opening (far grazing lamps); 0 width: off
       merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
       min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
       border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis; -1: off
+      border_side_ratio: 0.5    # ... if that side is at least this fraction of the polygon's longest side
+      subpixel_corners: true    # refine the Algorithm 1 corners: line fit to each side's sub-pixel iso-contour, intersect
+      subpixel_level: 0.8       # iso-level between the local background (0) and T_U (1)
+      subpixel_band_px: 1.5     # px around a side whose edge points it fits (at most 1/4 of the shortest side)
+      subpixel_end_frac: 0.15   # fraction of each side's length at both ends left out (rounded corners)
+      subpixel_max_shift_px: 3.0    # px; a corner moving further keeps its Algorithm 1 position
+      subpixel_max_spread_px: 0.35  # px RMS; a ragged side (louvre cells) keeps its Algorithm 1 line
       roll_max_deg: 20.0        # paper: roll within +-20 deg (camera held upright)
       roll_free_cone_deg: 15.0  # no roll test when the emitter normal is this close to the optical axis
       tilt_min_deg: 10.0        # paper: tilt [10, 90] deg from the ceiling plane
       tilt_max_deg: 90.0
+      world_tilt_max_deg: 10.0  # frames with a pose: emitter normal within this of world down (-z_W); -1: off
+      gravity_pnp: true         # frames with a pose: also solve the emitter constrained horizontal (4 DOF) when no PnP pose passes
       distance_min_m: 0.3
       distance_max_m: 15.0
       max_reproj_px: 3.0        # RMS corner reprojection error of the PnP pose ...

@@ -72,6 +72,23 @@ def read_frames(path: Path):
     cap.release()
 
 
+def survey_frame_poses(d: Path) -> tuple[pd.DataFrame, np.ndarray]:
+    """``(frame_poses, T_D_C)`` as the engine builds them for the stage: the survey's
+    pose file (``T_W_D``, not the ground-truth camera poses) interpolated at each
+    frame's time, and the survey's extrinsic (:func:`lampflow.engine.build_plan`)."""
+    from lampflow.engine import _pipeline
+    from lampflow.frames import open_frame_source
+    from lampflow.poses import interpolate, read_tum
+    from lampflow.survey import load_survey
+    survey = load_survey(d / "survey.yaml", _pipeline(str(ROOT / "pipeline.yaml")))
+    src = open_frame_source(survey.frames, survey.base, survey.path)
+    ids = src.frame_ids
+    tq, ok, _ = interpolate(read_tum(survey.poses), src.times[ids], survey.max_gap_s, survey.on_gap)
+    table = pd.DataFrame(tq, columns=["tx", "ty", "tz", "qx", "qy", "qz", "qw"])
+    table.insert(0, "frame_id", ids.astype(np.int64))
+    return table[ok].reset_index(drop=True), survey.T_D_C
+
+
 def _covered(poly: np.ndarray, lamp_area) -> float:
     """Fraction of a blob polygon's area covered by ground-truth emitters."""
     P = Polygon(poly).buffer(0)
@@ -95,8 +112,9 @@ def lamp_states(d: Path) -> dict:
     return {k: v.get("state", "") for k, v in lamps.items()}
 
 
-def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
+def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) -> dict:
     camera = read_camera_yaml(d / "camera.yaml")
+    poses, T_D_C = survey_frame_poses(d) if use_poses else (None, None)
     gt, _ = load_ground_truth(d / "ground_truth")
     model_of = dict(zip(gt.lamps["lamp_id"], gt.lamps["model_id"]))
     state_of = lamp_states(d)
@@ -105,7 +123,8 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
     lamp_rows, blob_rows, times, kept_counts = [], [], [], []
     for fid, frame in enumerate(read_frames(d / "frames.mp4")):
         t0 = time.perf_counter()
-        cands = detect_candidates(frame, camera, catalogue, params)["candidates"]
+        fp = poses[poses["frame_id"] == fid].drop(columns="frame_id") if poses is not None else None
+        cands = detect_candidates(frame, camera, catalogue, params, fp, T_D_C)["candidates"]
         times.append(time.perf_counter() - t0)
         kept_counts.append(int(cands["kept"].sum()))
         vis = gt.visibility[gt.visibility["frame_id"] == fid].reset_index(drop=True)
@@ -136,6 +155,7 @@ def evaluate_survey(d: Path, catalogue, params: dict) -> dict:
             if len(h):
                 best = h.loc[h["reproj_px"].idxmin()]
                 why.append(f"{best['reason']} tilt={best['tilt_deg']:.1f} roll={best['roll_deg']:.1f} "
+                           f"wtilt={best['world_tilt_deg']:.1f} "
                            f"rp={best['reproj_px']:.2f} d={best['distance_m']:.1f}")
             else:   # no hypothesis of its model: the blob-only reason (border, no_peak, area, hull)
                 g = cands[cands["blob_id"] == b]
@@ -184,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lampflow_bench_candidates"))
     ap.add_argument("--param", action="append", default=[], help="override a stage parameter: name=value")
     ap.add_argument("--show-missed", action="store_true")
+    ap.add_argument("--no-poses", action="store_true",
+                    help="do not give the stage the frame poses (camera-frame filters only)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     params = dict(DEFAULT_PARAMS)
@@ -199,7 +221,7 @@ def main(argv=None) -> int:
         for scene in args.scenes.split(","):
             for seed in [int(s) for s in args.seeds.split(",")]:
                 d = survey_dir(args.work, scene, seed, args.frames, size)
-                r = evaluate_survey(d, catalogue, params)
+                r = evaluate_survey(d, catalogue, params, not args.no_poses)
                 missed = r.pop("_missed")
                 pooled.append({k: r.pop(k) for k in ("_lamps", "_elig", "_unocc", "_times", "_kept")})
                 if args.show_missed and len(missed):

@@ -144,3 +144,73 @@ def fit_polygon_from_mask(mask: np.ndarray, k: int, variant: str = "combined") -
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     pts = np.concatenate([c.reshape(-1, 2) for c in contours]) if contours else np.zeros((0, 2))
     return fit_polygon(pts, k, variant)
+
+
+def refine_polygon_sides(poly: np.ndarray, points: np.ndarray, normals: np.ndarray | None = None,
+                         band_px: float = 1.5, end_frac: float = 0.15, min_points: int = 4,
+                         max_shift_px: float = 3.0, max_normal_deg: float = 40.0,
+                         max_spread_px: float = np.inf) -> np.ndarray:
+    """Sub-pixel corners: fit a line to the edge points of each side, intersect neighbours.
+
+    Algorithm 1 works on the convex hull of pixel-quantised outline points, so each
+    corner it returns is a hull vertex (or the apex of two hull edges) and carries
+    the quantisation and the rounding of the blob's corners by blur. Here every side
+    ``P_i P_{i+1}`` of ``poly`` collects the ``points`` (e.g. a sub-pixel iso-contour
+    of the image at the blob's threshold) that lie within ``band_px`` of it, project
+    inside its central part (``end_frac`` of its length excluded at both ends: the
+    rounded corners) and — when ``normals`` (unit, pointing from dark to bright, i.e.
+    the image gradient) are given — whose normal is within ``max_normal_deg`` of the
+    side's inward normal (this rejects the edges of internal dark bars and of the
+    opposite side of a thin blob). ``cv2.fitLine`` (Huber) gives the side's line; the
+    refined corner ``i`` is the intersection of the lines of sides ``i−1`` and ``i``.
+    A side with fewer than ``min_points`` points, or whose points scatter about the
+    fitted line by more than ``max_spread_px`` (RMS; a ragged edge such as the ends
+    of a louvre's cells, where the hull's outer envelope is the better edge), keeps
+    its original line; a corner
+    that would move by more than ``max_shift_px`` (near-parallel neighbours) keeps
+    its original position. Returns a (k, 2) float64 array in the order of ``poly``.
+    """
+    P = np.asarray(poly, float).reshape(-1, 2)
+    k = len(P)
+    pts = np.asarray(points, float).reshape(-1, 2)
+    if k < 3 or len(pts) < min_points:
+        return P.copy()
+    sgn = 1.0 if signed_area(P) > 0 else -1.0      # inward normal of side i = sgn · rot90(t)
+    lines = []                                       # (point on line, unit direction) per side
+    for i in range(k):
+        a, b = P[i], P[(i + 1) % k]
+        d = b - a
+        L = float(np.hypot(*d))
+        if L <= 0:
+            lines.append((a, np.array([1.0, 0.0])))
+            continue
+        t = d / L
+        n_in = sgn * np.array([-t[1], t[0]])
+        rel = pts - a
+        s = rel @ t
+        off = rel @ n_in
+        sel = (s >= end_frac * L) & (s <= (1 - end_frac) * L) & (np.abs(off) <= band_px)
+        if normals is not None:
+            sel &= (np.asarray(normals, float).reshape(-1, 2) @ n_in) >= np.cos(np.radians(max_normal_deg))
+        if int(sel.sum()) < min_points:
+            lines.append((a, t))
+            continue
+        vx, vy, x0, y0 = cv2.fitLine(pts[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+        u = np.array([vx, vy], float)
+        spread = float(np.sqrt(np.mean(((pts[sel] - [x0, y0]) @ np.array([-u[1], u[0]])) ** 2)))
+        if spread > max_spread_px:
+            lines.append((a, t))
+            continue
+        lines.append((np.array([x0, y0], float), u if u @ t >= 0 else -u))
+    out = P.copy()
+    for i in range(k):
+        (p1, u1), (p2, u2) = lines[i - 1], lines[i]
+        den = u1[0] * u2[1] - u1[1] * u2[0]
+        if abs(den) < 1e-6:
+            continue
+        r = p2 - p1
+        s = (r[0] * u2[1] - r[1] * u2[0]) / den
+        c = p1 + s * u1
+        if np.hypot(*(c - P[i])) <= max_shift_px:
+            out[i] = c
+    return out

@@ -49,8 +49,40 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    it is not the default because the downstream selection test of model_2 at
    tests/test_selection.py VIEWS[2] then fails (its coarse pose moves from
    < 8 % to 12 % of the distance while the candidate's corners move < 0.07 px).
+   Instead the 3×3 opening is kept and the components of the un-opened mask that
+   are thin (``cv2.minAreaRect`` width ≤ ``thin_max_width_px``), elongated
+   (length ≥ ``thin_min_aspect`` × width), saturated (a pixel of the peak mask)
+   and damaged by the opening are restored whole
+   (:func:`thin_saturated_components`). Specks, stubs and unsaturated rims are
+   still opened away. Measured with benchmarks/candidates.py, 640×480, lab + office
+   seeds 101/202 (751 eligible lamp-frames): width 4 px, recall 0.872 → 0.915
+   (lab seed 202: 0.801 → 0.880), distractors rejected 0.867 → 0.864 of 797; with
+   the sub-pixel corners and the world filters below, 4 → 6 px moved lab seed 202
+   from 0.860 to 0.931 (a far lamp's band is a thin parallelogram whose acute ends
+   the opening cut, shortening the polygon and failing its PnP).
 5. Algorithm 1 (:func:`lampflow.polyfit.fit_polygon`, combined inner/outer
    scores) with ``k`` = number of emitter corners of each catalogue model.
+   Not in the paper (``subpixel_corners``, default on): the polygon's corners are
+   refined to sub-pixel (:func:`refine_corners`): each side gets a line fitted
+   (``cv2.fitLine``, Huber) to the points of the blob's iso-contour
+   (:func:`iso_edge_points`, marching squares by ``contourpy``) that lie within
+   ``subpixel_band_px`` of it, away from its ends (``subpixel_end_frac``) and whose
+   gradient faces the side; neighbouring lines are intersected
+   (:func:`lampflow.polyfit.refine_polygon_sides`). Why: Algorithm 1's corners are
+   hull vertices of pixel-quantised outline points, cut off by the blob's blurred
+   (rounded) corners. The iso-level is ``bg + subpixel_level·(T_U − bg)``, ``bg``
+   the median of the crop's pixels below ``T_U``: at ``T_U`` itself (level 1) the
+   outline lies ~0.6 px inside the emitter (the threshold is near saturation) and
+   the pooled median corner error of eligible unoccluded lamps (lab + office,
+   640×480, seeds 101/202) went 1.098 → 1.256 px; level 0.75 → 1.041, 0.85 → 0.857,
+   0.8 → 0.817 px (recall 0.915 → 0.939). 0.8, not 0.85 (0.741 px with the world
+   filters), because at 0.85 tests/test_selection.py model_2 at VIEWS[2] fails:
+   the candidate's pose improves (6.8 → 6.4 % of the distance) but the selection's
+   coarse depth moves to 1.05 (11.7 %). A side whose points scatter by more than
+   ``subpixel_max_spread_px`` RMS keeps its Algorithm 1 line: the ends of a
+   louvre's cells (model_4) make a ragged edge whose outer envelope (the hull) is
+   the better estimate (rendered model_4, tests/test_selection.py VIEWS[1]: corner
+   error 1.25 px without refinement, 2.09 refined without this test, 1.37 with it).
 6. PnP of the model's emitter corners against the fitted polygon, one
    hypothesis per corner correspondence that the emitter's symmetry does not
    make redundant. The paper's solver is ``SOLVEPNP_ITERATIVE`` (Levenberg–
@@ -72,6 +104,26 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    benchmarks/candidates.py (office, seed 101, 640×480, 40 frames): 475 distractor
    blobs, nearly all windows of the far wall cut by the bottom edge; without the
    border test 35 % of them were rejected.
+8. Not in the paper, frames with a camera pose (inputs ``frame_poses``: this
+   frame's ``T_W_D``; ``extrinsic``: ``T_D_C``; world z up, DESIGN §2): the paper's
+   "tilt from the ceiling plane" can be tested against the world's horizontal,
+   which a camera-frame angle cannot. ``world_tilt_deg`` (:func:`world_tilt_deg`)
+   is the angle of the hypothesis' emission direction from world down; above
+   ``world_tilt_max_deg`` the reason is ``world_tilt``. Measured with
+   benchmarks/candidates.py (office seeds 101/202 + lab seed 202, 640×480, filter
+   off): the distractor blobs with a kept hypothesis (window panes of the far wall at
+   10–20° elevation) have world tilt median 15°, 5th percentile 10°; eligible lamps
+   median 1.2°, 90th percentile 6.5° (the synthetic lamps hang within 3° of
+   horizontal). The PnP of a far grazing lamp is ill-conditioned, so with a pose a
+   correspondence whose unconstrained poses all fail gets one more solution: the
+   emitter constrained horizontal and facing down
+   (:func:`solve_horizontal_emitter_pose`, 4 unknowns, closed form + LM;
+   ``gravity_pnp``). Lab + office, 640×480, seeds 101/202: world filter at 10°
+   without the constrained solve, distractors rejected 0.851 → 0.994 of 797, recall
+   0.927 → 0.874; with it, recall 0.908 (0.947 with the 6 px thin rule), distractors
+   0.994. A frame without a pose gets the camera-frame filters only
+   (``world_tilt_deg`` NaN). The engine passes a per-frame stage its frame's row of
+   ``frame_poses`` (docs/CONTRACTS.md §2).
 
 Angles of a hypothesis, from ``T_C_O = [R | t]`` (camera ← lamp), with
 ``n = R[:, 2]`` the lamp's emission direction (+z_O, towards the floor) in the
@@ -87,9 +139,9 @@ camera frame and ``r = t / |t|`` the viewing ray to the emitter centre:
 * ``roll_deg = atan2(n_x, n_y)``: the roll of the camera about its optical axis
   implied by the hypothesis if the lamp hangs horizontally — the angle from the
   image's downward axis (+v) to the image-plane projection of the emission
-  direction, in (−180°, 180°]. The candidates stage has no gravity (poses are
-  not an input), so, as the paper does, it assumes the camera is held roughly
-  upright and keeps |roll| ≤ ``roll_max_deg`` = 20°. For a camera rolled by ρ
+  direction, in (−180°, 180°]. Like the paper, the stage assumes the camera is
+  held roughly upright and keeps |roll| ≤ ``roll_max_deg`` = 20° (with or without
+  a frame pose; with one, ``world_tilt_deg`` adds the world-frame test, step 8). For a camera rolled by ρ
   and pitched up by any angle < 90° a ceiling lamp gives exactly ρ; a bright
   rectangle on a side wall gives about ±90°, one on the floor (a reflection)
   about 180°. When the emission direction is within ``roll_free_cone_deg`` of
@@ -127,10 +179,11 @@ tx … qw    float   ``T_C_O`` from PnP (m, scalar-last quaternion); NaN for blo
 distance_m float   |t|, m
 roll_deg   float   see above, degrees
 tilt_deg   float   see above, degrees
+world_tilt_deg float emission direction from world down (step 8), degrees; NaN without a pose
 reproj_px  float   RMS distance between fitted and reprojected corners, px
 kept       bool    passed every filter (goes on to the tensor stage)
 reason     str     "" when kept, else ";"-joined failures among: ``behind_camera``,
-                   ``reproj``, ``distance``, ``roll``, ``tilt``; blob-only rows:
+                   ``reproj``, ``distance``, ``roll``, ``tilt``, ``world_tilt``; blob-only rows:
                    ``area`` (blob smaller than ``min_blob_area_px``), ``no_peak`` (no
                    pixel ≥ max(``T_P``, ``peak_min_level``): no saturated core), ``border``
                    (a side of the fitted polygon lies along the image edge, within
@@ -151,14 +204,15 @@ import cv2
 import numpy as np
 import pandas as pd
 from scipy.ndimage import uniform_filter1d
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from lampflow.polyfit import fit_polygon, signed_area
-from lampflow.transforms import POSE_COLUMNS
+from lampflow.polyfit import fit_polygon, refine_polygon_sides, signed_area
+from lampflow.transforms import POSE_COLUMNS, poses_from_table
 
 COLUMNS = (["blob_id", "hyp_id", "model_id", "k", "corners_px", "blob_area_px",
             "bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1"] + list(POSE_COLUMNS)
-           + ["distance_m", "roll_deg", "tilt_deg", "reproj_px", "kept", "reason",
+           + ["distance_m", "roll_deg", "tilt_deg", "world_tilt_deg", "reproj_px", "kept", "reason",
               "t_lower", "t_upper"])
 
 DEFAULT_PARAMS: dict[str, Any] = {
@@ -169,14 +223,24 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "require_peak": True,
     "peak_min_level": 230,
     "opening_kernel": 3,
+    "thin_max_width_px": 6.0,
+    "thin_min_aspect": 4.0,
     "merge_distance_px": 6,
     "min_blob_area_px": 20.0,
     "border_margin_px": 1.5,
     "border_side_ratio": 0.5,
+    "subpixel_corners": True,
+    "subpixel_band_px": 1.5,
+    "subpixel_level": 0.8,
+    "subpixel_end_frac": 0.15,
+    "subpixel_max_shift_px": 3.0,
+    "subpixel_max_spread_px": 0.35,
     "roll_max_deg": 20.0,
     "roll_free_cone_deg": 15.0,
     "tilt_min_deg": 10.0,
     "tilt_max_deg": 90.0,
+    "world_tilt_max_deg": 10.0,
+    "gravity_pnp": True,
     "distance_min_m": 0.3,
     "distance_max_m": 15.0,
     "max_reproj_px": 3.0,
@@ -278,6 +342,15 @@ def peak_threshold(F_hat: np.ndarray, t_lower: int, b_lower: float = 0.015) -> i
     return int(max(k, first_rise))
 
 
+def box_smooth(frame: np.ndarray, box_kernel: int = 3) -> np.ndarray:
+    """uint8 greyscale frame smoothed by the normalized ``box_kernel`` × ``box_kernel`` box filter."""
+    img = np.asarray(frame)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    img = img.astype(np.uint8, copy=False)
+    return cv2.blur(img, (int(box_kernel), int(box_kernel))) if box_kernel > 1 else img
+
+
 def bright_mask(frame: np.ndarray, box_kernel: int = 3, hist_smooth: int = 11,
                 b_upper: float = 1.0, b_lower: float = 0.015,
                 peak_min_level: int = 0) -> tuple[np.ndarray, np.ndarray, int, int, int]:
@@ -287,11 +360,7 @@ def bright_mask(frame: np.ndarray, box_kernel: int = 3, hist_smooth: int = 11,
     ``smoothed ≥ T_U`` (the paper's binary image) and
     ``smoothed ≥ max(T_P, peak_min_level)`` (saturated cores).
     """
-    img = np.asarray(frame)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    img = img.astype(np.uint8, copy=False)
-    smooth = cv2.blur(img, (int(box_kernel), int(box_kernel))) if box_kernel > 1 else img
+    smooth = box_smooth(frame, box_kernel)
     F_hat = smoothed_histogram(smooth, hist_smooth)
     t_lower, t_upper = histogram_thresholds(F_hat, b_upper, b_lower, max(int(hist_smooth), 1))
     t_peak = peak_threshold(F_hat, t_lower, b_lower)
@@ -300,8 +369,94 @@ def bright_mask(frame: np.ndarray, box_kernel: int = 3, hist_smooth: int = 11,
     return mask, peak, t_lower, t_upper, t_peak
 
 
+def thin_saturated_components(mask: np.ndarray, opened: np.ndarray, peak_mask: np.ndarray | None,
+                              max_width_px: float, min_aspect: float, min_area_px: float) -> np.ndarray:
+    """Pixels of the thin, elongated, saturated components of ``mask`` that the opening damaged.
+
+    A component (8-connected) of the un-opened ``mask`` is returned whole when it
+    holds a pixel of ``peak_mask`` (a saturated core; any pixel if ``peak_mask`` is
+    None), the opening removed some of it, its minimum-area rectangle
+    (``cv2.minAreaRect`` of its pixel centres, + 1 px for the pixel size) is at most
+    ``max_width_px`` wide and at least ``min_aspect`` times longer than wide, and it
+    covers ≥ ``min_area_px`` pixels. That is a far lamp seen at grazing elevation
+    (a band 1–4 px wide that a 3×3 opening erases or cuts at its acute ends); the
+    opening's targets — specks, ragged rims, thin bridges between two bright
+    areas — are not elongated, not saturated, or part of a wide component.
+    Returns a 0/1 uint8 image (same shape).
+    """
+    out = np.zeros_like(mask)
+    if max_width_px <= 0:
+        return out
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    lost = np.bincount(labels[(mask > 0) & (opened == 0)], minlength=n) if n > 1 else np.zeros(n, int)
+    sat = (np.bincount(labels[(np.asarray(peak_mask) > 0) & (mask > 0)], minlength=n) > 0
+           if peak_mask is not None else np.ones(n, bool))
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        if area < min_area_px or not lost[i] or not sat[i] or max(w, h) < min_aspect:
+            continue
+        ys, xs = np.nonzero(labels[y:y + h, x:x + w] == i)
+        (_, _), (a, b), _ = cv2.minAreaRect(np.column_stack([xs, ys]).astype(np.float32))
+        wid, length = min(a, b) + 1.0, max(a, b) + 1.0
+        if wid <= max_width_px and length >= min_aspect * wid:
+            out[y:y + h, x:x + w] |= (labels[y:y + h, x:x + w] == i).astype(np.uint8)
+    return out
+
+
+def iso_edge_points(smooth: np.ndarray, level: float, bbox: tuple[int, int, int, int],
+                    pad: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel iso-contour of ``smooth`` at ``level`` around a blob, with edge normals.
+
+    Marching squares (``contourpy``, matplotlib's contouring library) on the crop
+    ``bbox`` ± ``pad`` px: the sub-pixel version of the thresholded blob's outline,
+    in frame px (pixel centres at integer coordinates). Returns ``(points (n, 2),
+    normals (n, 2))``, the normals being the unit image gradient (dark → bright)
+    bilinearly sampled at each point (zero where the gradient vanishes).
+    """
+    import contourpy
+
+    x0, y0, x1, y1 = bbox
+    H, W = smooth.shape[:2]
+    xa, ya, xb, yb = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, W), min(y1 + pad, H)
+    z = np.asarray(smooth[ya:yb, xa:xb], np.float64)
+    if z.shape[0] < 2 or z.shape[1] < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    lines = contourpy.contour_generator(z=z, line_type=contourpy.LineType.Separate).lines(float(level))
+    if not lines:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pts = np.concatenate(lines).astype(np.float64)
+    gy, gx = np.gradient(z)
+    g = np.stack([cv2.remap(a.astype(np.float32), pts[:, 0].astype(np.float32)[:, None],
+                            pts[:, 1].astype(np.float32)[:, None], cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE).ravel() for a in (gx, gy)], axis=1)
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    normals = np.divide(g, norm, out=np.zeros_like(g), where=norm > 0)
+    return pts + (xa, ya), normals
+
+
+def refine_corners(poly: np.ndarray, smooth: np.ndarray, level: float, bbox, params: dict[str, Any]) -> np.ndarray:
+    """Sub-pixel corners of a fitted polygon (:func:`lampflow.polyfit.refine_polygon_sides`
+    on the blob's iso-contour at the threshold ``level``); ``poly`` unchanged when off."""
+    if not params["subpixel_corners"] or len(poly) < 3:
+        return poly
+    f = float(params["subpixel_level"])
+    if f < 1.0:     # a level between the blob's threshold and the local background
+        x0, y0, x1, y1 = bbox
+        crop = smooth[max(y0 - 4, 0):y1 + 4, max(x0 - 4, 0):x1 + 4]
+        below = crop[crop < level]
+        bg = float(np.median(below)) if below.size else level
+        level = bg + f * (level - bg)
+    pts, normals = iso_edge_points(smooth, level, bbox)
+    short = float(np.min(np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)))
+    band = min(float(params["subpixel_band_px"]), 0.25 * short)
+    return refine_polygon_sides(poly, pts, normals, band_px=band, end_frac=float(params["subpixel_end_frac"]),
+                                max_shift_px=float(params["subpixel_max_shift_px"]),
+                                max_spread_px=float(params["subpixel_max_spread_px"]))
+
+
 def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: float = 6,
-               peak_mask: np.ndarray | None = None) -> list[dict[str, Any]]:
+               peak_mask: np.ndarray | None = None, thin_max_width_px: float = 0.0,
+               thin_min_aspect: float = 4.0, thin_min_area_px: float = 20.0) -> list[dict[str, Any]]:
     """Opening, contours and merging of adjacent contours (paper §3.2.1).
 
     Contours whose pixels are within ``merge_distance_px`` of each other are
@@ -316,6 +471,10 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
     the emitter) is not merged into the lamp's blob, and they give blobs with
     ``peak = False``. Without ``peak_mask`` every blob has ``peak = True``.
 
+    ``thin_max_width_px`` > 0: components of the un-opened mask that are thin,
+    elongated and saturated (:func:`thin_saturated_components`) are restored whole
+    after the opening (far lamps at grazing elevation).
+
     Returns a list (ordered by bbox top, then left) of dicts: ``points`` (n, 2)
     float64 px, the corners of the member contours' boundary pixels (pixel
     centres at integer coordinates, so corners at ±0.5), ``area`` (px², summed
@@ -329,8 +488,10 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
         # erosion, then dilation by the reflected element about the mirrored anchor:
         # with an even size cv2.MORPH_OPEN would shift the result by one pixel
         a = (n - 1) // 2
-        m = cv2.dilate(cv2.erode(m, ker, anchor=(a, a)), np.ascontiguousarray(ker[::-1, ::-1]),
-                       anchor=(n - 1 - a, n - 1 - a))
+        opened = cv2.dilate(cv2.erode(m, ker, anchor=(a, a)), np.ascontiguousarray(ker[::-1, ::-1]),
+                            anchor=(n - 1 - a, n - 1 - a))
+        m = opened | thin_saturated_components(m, opened, peak_mask, float(thin_max_width_px),
+                                               float(thin_min_aspect), float(thin_min_area_px))
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return []
@@ -509,12 +670,100 @@ def solve_emitter_poses(corners_O: np.ndarray, corners_px: np.ndarray, camera,
     return out
 
 
+def solve_horizontal_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray, camera,
+                                  R_W_C: np.ndarray, refine_below_px: float = np.inf
+                                  ) -> tuple[np.ndarray, float] | None:
+    """Pose of an emitter constrained to the world's horizontal plane, facing down.
+
+    With the camera's rotation in the world known (frame poses, world z up), a
+    ceiling emitter has only 4 unknowns (yaw and position) instead of 6. Each image
+    corner's viewing ray, rotated into the world and scaled to unit height
+    (``P_i = r_W / r_W,z``), is the emitter's footprint on the ceiling divided by
+    its height ``h`` above the camera; the footprint is the model's corners turned
+    by the yaw ψ and shifted. So ``P_i = (1/h)·R(ψ)·m_i + c/h`` — a 2-D similarity,
+    solved in closed form (Umeyama, proper rotation only) from the model corners
+    ``m_i = (x_i, −y_i)`` (``R_W_O = R_z(ψ)·diag(1, −1, −1)``: +z_O points down).
+    Why: at grazing elevation the unconstrained planar PnP of a small emitter is
+    ill-conditioned (its orientation off by 10–40°, its distance by up to 2×,
+    measured with benchmarks/candidates.py); the constrained solution is not.
+    The closed form is then refined by Levenberg–Marquardt of the 4 parameters on
+    the image reprojection error, unless its error exceeds ``refine_below_px``
+    (a wrong correspondence or a non-lamp shape; saves the refinement's cost).
+    Returns ``(T_C_O, RMS reprojection px)``, or None when a ray points below the
+    horizon or the fit is degenerate.
+    """
+    img = np.ascontiguousarray(corners_px, np.float64).reshape(-1, 1, 2)
+    xy = cv2.undistortPoints(img, camera.K, camera.dist).reshape(-1, 2)
+    rays = np.column_stack([xy, np.ones(len(xy))]) @ np.asarray(R_W_C, float).T
+    if np.any(rays[:, 2] <= 1e-6):
+        return None
+    P = rays[:, :2] / rays[:, 2:3]
+    M = np.asarray(corners_O, float)[:, :2] * [1.0, -1.0]
+    mu_P, mu_M = P.mean(0), M.mean(0)
+    A, B = P - mu_P, M - mu_M
+    var_M = float((B ** 2).sum())
+    if var_M <= 0:
+        return None
+    U, S, Vt = np.linalg.svd(A.T @ B)
+    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R2 = U @ D @ Vt
+    sigma = float(np.trace(np.diag(S) @ D)) / var_M
+    if not sigma > 0:
+        return None
+    h = 1.0 / sigma
+    c = (mu_P - sigma * R2 @ mu_M) * h
+    R_W_O = np.eye(3)
+    R_W_O[:2, :2] = R2
+    R_W_O = R_W_O @ np.diag([1.0, -1.0, -1.0])
+    R_C_W = np.asarray(R_W_C, float).T
+
+    def pose(x):        # x = (ψ, c_x, c_y, h): yaw and emitter centre relative to the camera, world axes
+        cz, sz = math.cos(x[0]), math.sin(x[0])
+        T = np.eye(4)
+        T[:3, :3] = R_C_W @ np.array([[cz, sz, 0.0], [sz, -cz, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, 3] = R_C_W @ np.array([x[1], x[2], x[3]])
+        return T
+
+    x0 = np.array([math.atan2(R2[1, 0], R2[0, 0]), c[0], c[1], h])
+    target = np.reshape(corners_px, (-1, 2))
+    rms0 = reprojection_rms(pose(x0), corners_O, corners_px, camera)
+    if not rms0 <= refine_below_px:
+        return pose(x0), rms0
+    # The similarity is least squares on the unit-height plane, where far corners weigh
+    # more; Levenberg–Marquardt of the 4 parameters on the image reprojection error
+    # (the cost the unconstrained PnP minimises) finishes it.
+    rvec_CW = cv2.Rodrigues(np.ascontiguousarray(R_C_W))[0]
+    m3 = np.asarray(corners_O, float)
+
+    def points_W(x):    # emitter corners relative to the camera, world axes, and d/dψ
+        cz, sz = math.cos(x[0]), math.sin(x[0])
+        X = m3 @ np.array([[cz, sz, 0.0], [sz, -cz, 0.0], [0.0, 0.0, -1.0]]).T + x[1:4]
+        dX = m3 @ np.array([[-sz, cz, 0.0], [cz, sz, 0.0], [0.0, 0.0, 0.0]]).T
+        return X, dX
+
+    def project(x):     # pixels and their Jacobian: projectPoints' d(uv)/d(tvec) is d(uv)/d(camera point)
+        X, dX = points_W(x)
+        uv, J = cv2.projectPoints(X.reshape(-1, 1, 3), rvec_CW, np.zeros(3), camera.K, camera.dist)
+        dP = J[:, 3:6].reshape(-1, 2, 3) @ R_C_W              # d(uv_i)/d(X_i), (k, 2, 3)
+        jac = np.concatenate([np.einsum("kab,kb->ka", dP, dX)[..., None], dP], axis=2)
+        return uv.reshape(-1, 2), jac.reshape(-1, 4)
+
+    res = least_squares(lambda x: (project(x)[0] - target).ravel(), x0, jac=lambda x: project(x)[1],
+                        method="lm", x_scale=np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), max_nfev=40)
+    T = pose(res.x)
+    rms = reprojection_rms(T, corners_O, corners_px, camera)
+    return (T, rms) if res.x[3] > 0 and rms <= rms0 else (pose(x0), rms0)
+
+
 def filter_reasons(distance: float, roll: float, tilt: float, reproj: float, tz: float,
-                   params: dict[str, Any], off_axis: float = 90.0) -> list[str]:
+                   params: dict[str, Any], off_axis: float = 90.0,
+                   world_tilt: float = float("nan")) -> list[str]:
     """Names of the filters a hypothesis fails (empty list = kept).
 
     ``off_axis`` (deg, :func:`off_axis_deg`): the roll test is skipped below
-    ``params["roll_free_cone_deg"]``, where roll is undefined.
+    ``params["roll_free_cone_deg"]``, where roll is undefined. ``world_tilt``
+    (deg, :func:`world_tilt_deg`; NaN = the frame has no pose): fails
+    ``world_tilt`` above ``params["world_tilt_max_deg"]`` (a negative value disables).
     """
     out = []
     if not tz > 0:
@@ -527,7 +776,46 @@ def filter_reasons(distance: float, roll: float, tilt: float, reproj: float, tz:
         out.append("roll")
     if not params["tilt_min_deg"] <= tilt <= params["tilt_max_deg"]:
         out.append("tilt")
+    wmax = float(params.get("world_tilt_max_deg", -1.0))
+    if wmax >= 0 and np.isfinite(world_tilt) and world_tilt > wmax:
+        out.append("world_tilt")
     return out
+
+
+def camera_rotation_in_world(frame_poses, extrinsic=None) -> np.ndarray | None:
+    """``R_W_C`` (3×3) of this frame, or None when the frame has no pose.
+
+    ``frame_poses``: this frame's pose row(s) of the engine's ``frame_poses`` table
+    (``tx … qw`` = ``T_W_D``); a 4×4 ``T_W_D`` array is accepted too. ``extrinsic``:
+    ``T_D_C`` (None = identity). ``T_W_C = T_W_D · T_D_C`` (DESIGN §2; world z up).
+    """
+    if frame_poses is None:
+        return None
+    if isinstance(frame_poses, pd.DataFrame):
+        rows = frame_poses.dropna(subset=list(POSE_COLUMNS))
+        if not len(rows):
+            return None
+        if len(rows) > 1 and rows[list(POSE_COLUMNS)].drop_duplicates().shape[0] > 1:
+            raise ValueError("candidates: frame_poses must hold this frame's pose only "
+                             f"({len(rows)} different rows given)")
+        T_W_D = poses_from_table(rows.iloc[:1])[0]
+    else:
+        T_W_D = np.asarray(frame_poses, float).reshape(4, 4)
+        if not np.all(np.isfinite(T_W_D)):
+            return None
+    T_D_C = np.eye(4) if extrinsic is None else np.asarray(extrinsic, float).reshape(4, 4)
+    return (T_W_D @ T_D_C)[:3, :3]
+
+
+def world_tilt_deg(T_C_O: np.ndarray, R_W_C: np.ndarray | None) -> float:
+    """Angle (deg) between the hypothesis' emission direction and the world's down
+    direction −z_W: 0 for an emitter in a horizontal (ceiling) plane facing down,
+    90 for a vertical pane (window, monitor), 180 facing up (a floor reflection).
+    NaN without a camera pose."""
+    if R_W_C is None:
+        return float("nan")
+    n_W = R_W_C @ T_C_O[:3, 2]
+    return math.degrees(math.acos(float(np.clip(-n_W[2], -1.0, 1.0))))
 
 
 # --------------------------------------------------------------------------- stage
@@ -535,7 +823,9 @@ def _corners_json(p: np.ndarray) -> str:
     return json.dumps([[round(float(u), 3), round(float(v), 3)] for u, v in np.asarray(p).reshape(-1, 2)])
 
 
-def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, Any]) -> dict[str, pd.DataFrame]:
+def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, Any],
+                      frame_poses: pd.DataFrame | np.ndarray | None = None,
+                      extrinsic: np.ndarray | None = None) -> dict[str, pd.DataFrame]:
     """Per-frame pose candidates (paper §3.2): blobs → polygons → PnP → filters.
 
     Parameters
@@ -545,6 +835,10 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     catalogue : :class:`lampflow.catalogue.Catalogue`; uses each model's
         ``emitter_corners`` (k, 3) m in frame O, ``emitter_kind``, ``emitter_symmetries``.
     params : the stage's parameters (see pipeline.yaml; :data:`DEFAULT_PARAMS`).
+    frame_poses : optional, this frame's row of the engine's ``frame_poses``
+        (``T_W_D``; or a 4×4 array). With it, the world-tilt filter applies
+        (:func:`world_tilt_deg`); without (None or no row), only the camera-frame filters.
+    extrinsic : optional ``T_D_C`` (4×4), identity when None.
 
     Returns
     -------
@@ -555,8 +849,11 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                                                   float(p["b_upper"]), float(p["b_lower"]),
                                                   int(p["peak_min_level"]))
     blobs = find_blobs(mask, int(p["opening_kernel"]), float(p["merge_distance_px"]),
-                       peak if p["require_peak"] else None)
+                       peak if p["require_peak"] else None, float(p["thin_max_width_px"]),
+                       float(p["thin_min_aspect"]), float(p["min_blob_area_px"]))
     H, W = np.shape(frame)[:2]
+    smooth = box_smooth(frame, int(p["box_kernel"])) if p["subpixel_corners"] else None
+    R_W_C = camera_rotation_in_world(frame_poses, extrinsic)
 
     models = list(catalogue.models.values())
     model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
@@ -574,7 +871,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
             rows.append({**base, "hyp_id": -1, "model_id": "", "k": k,
                          "corners_px": _corners_json(poly), **nan_pose,
                          "distance_m": float("nan"), "roll_deg": float("nan"),
-                         "tilt_deg": float("nan"), "reproj_px": float("nan"),
+                         "tilt_deg": float("nan"), "world_tilt_deg": float("nan"), "reproj_px": float("nan"),
                          "kept": False, "reason": reason})
 
         if not ks:
@@ -586,7 +883,8 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
         if not blob["peak"]:
             blob_only("no_peak", order_like_emitter(fit_polygon(blob["points"], ks[0])), ks[0])
             continue
-        polys = {k: order_like_emitter(fit_polygon(blob["points"], k)) for k in ks}
+        polys = {k: order_like_emitter(refine_corners(fit_polygon(blob["points"], k), smooth,
+                                                      t_upper - 0.5, blob["bbox"], p)) for k in ks}
         if p["border_margin_px"] >= 0 and truncated_by_border(polys[ks[0]], W, H, p["border_margin_px"],
                                                                 float(p["border_side_ratio"])):
             blob_only("border", polys[ks[0]], len(polys[ks[0]]))
@@ -610,22 +908,37 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                     # Of the pose solutions of this correspondence keep the one that
                     # passes the filters, else the one closest to the image.
                     best = None
-                    for T, reproj in solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"])):
-                        if not np.all(np.isfinite(T)):
-                            continue
-                        dist, roll, tilt = pose_angles(T)
-                        reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p_blob, off_axis_deg(T))
-                        key = (bool(reasons), reproj)
-                        if best is None or key < best[0]:
-                            best = (key, T, reproj, dist, roll, tilt, reasons)
+                    sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
+                    gravity = R_W_C is not None and p["gravity_pnp"]
+                    while sols:
+                        for T, reproj in sols:
+                            if not np.all(np.isfinite(T)):
+                                continue
+                            dist, roll, tilt = pose_angles(T)
+                            wtilt = world_tilt_deg(T, R_W_C)
+                            reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p_blob, off_axis_deg(T),
+                                                     wtilt)
+                            key = (bool(reasons), reproj)
+                            if best is None or key < best[0]:
+                                best = (key, T, reproj, dist, roll, tilt, wtilt, reasons)
+                        sols = []
+                        # no unconstrained pose passes: try the emitter horizontal (needs the frame's pose);
+                        # not when even the 6-DOF fit misses the reprojection tolerance: the 4-DOF one
+                        # cannot fit better (saves most calls on window panes)
+                        if (gravity and (best is None or best[0][0])
+                                and (best is None or best[2] <= float(p_blob["max_reproj_px"]))):
+                            gravity = False
+                            g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
+                                                              4.0 * float(p_blob["max_reproj_px"]))
+                            sols = [g] if g is not None else []
                     solved[cache_key] = best
                 best = solved[cache_key]
                 if best is None:
                     continue
-                _, T, reproj, dist, roll, tilt, reasons = best
+                _, T, reproj, dist, roll, tilt, wtilt, reasons = best
                 rows.append({**base, "hyp_id": hyp_id, "model_id": model.id, "k": k,
                              "corners_px": _corners_json(img), "_T": T,
-                             "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt,
+                             "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt, "world_tilt_deg": wtilt,
                              "reproj_px": reproj, "kept": not reasons, "reason": ";".join(reasons)})
                 hyp_id += 1
         if len(rows) == n_before:

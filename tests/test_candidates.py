@@ -385,3 +385,129 @@ def test_relative_reprojection_tolerance(catalogue):
     best = l1[l1["kept"]].iloc[0]
     assert 3.0 < best["reproj_px"] < 0.02 * longest
     assert np.linalg.norm(pose_from_row(best)[:3, 3] - T_C_O[:3, 3]) < 0.1 * np.linalg.norm(T_C_O[:3, 3])
+
+
+# ------------------------------------------------------------------ thin grazing blobs
+def test_thin_saturated_band_survives_the_opening():
+    # a far lamp at grazing elevation: a diagonal band 2 px wide, saturated
+    mask = np.zeros((120, 160), np.uint8)
+    cv2.line(mask, (20, 30), (120, 70), 255, 1)
+    mask[1:] |= mask[:-1]                         # 1 px wide steps → a band 2 px tall
+    peak = mask.copy()
+    opened_only = find_blobs(mask, 3, 6, peak, thin_max_width_px=0)
+    kept = find_blobs(mask, 3, 6, peak, thin_max_width_px=6)
+    n_px = int((mask > 0).sum())
+    assert sum(b["area"] for b in opened_only) < 0.5 * n_px       # the 3×3 cross erases most of it
+    assert sum(b["area"] for b in kept) > 0.4 * n_px                # contour area of a 2 px band ≈ half its pixels
+    assert len(kept) == 1 and kept[0]["bbox"][0] <= 20 and kept[0]["bbox"][2] >= 120
+    # the same band without a saturated core is still opened away
+    assert sum(b["area"] for b in find_blobs(mask, 3, 6, np.zeros_like(mask), thin_max_width_px=6)) < 0.5 * n_px
+    # specks and a short stub (not elongated) are still removed
+    speck = np.zeros((60, 60), np.uint8)
+    speck[10, 10] = speck[30, 30:32] = 255
+    speck[45:47, 40:43] = 255
+    assert find_blobs(speck, 3, 6, speck, thin_max_width_px=6) == []
+
+
+# ------------------------------------------------------------------ sub-pixel corners
+def test_refine_polygon_sides_recovers_exact_corners():
+    from lampflow.polyfit import refine_polygon_sides
+    rng = np.random.default_rng(3)
+    c, s = np.cos(np.radians(23)), np.sin(np.radians(23))
+    R = np.array([[c, -s], [s, c]])
+    true = (np.array([[-40, -8], [40, -8], [40, 8], [-40, 8]], float) @ R.T) + [100.3, 80.7]
+    pts, normals = [], []
+    for i in range(4):
+        a, b = true[i], true[(i + 1) % 4]
+        t = np.linspace(0.1, 0.9, 60)[:, None]      # rounded corners: no samples near them
+        pts.append(a + t * (b - a) + rng.normal(0, 0.05, (60, 2)))
+        d = (b - a) / np.linalg.norm(b - a)
+        normals.append(np.tile([-d[1], d[0]], (60, 1)))    # inward for this (counter-clockwise) order
+    pts, normals = np.concatenate(pts), np.concatenate(normals)
+    start = true + rng.uniform(-0.8, 0.8, true.shape)       # a pixel-quantised fit
+    out = refine_polygon_sides(start, pts, normals)
+    assert np.abs(out - true).max() < 0.1 < np.abs(start - true).max()
+    # normals pointing the wrong way (the other side of a thin blob) are not used
+    assert np.allclose(refine_polygon_sides(start, pts, -normals), start)
+    # a ragged side (scatter ≫ max_spread_px) keeps its original line
+    ragged = pts + rng.normal(0, 1.0, pts.shape)
+    assert np.allclose(refine_polygon_sides(start, ragged, normals, max_spread_px=0.35), start)
+
+
+def test_subpixel_corners_on_a_rendered_emitter(catalogue):
+    model = catalogue["model_1"]
+    T_W_O = lamp_pose(0.37, 3.1, 2.3, yaw_deg=17)
+    _, uv = project_lamp(model, camera_pose(40), T_W_O)
+    img = cv2.GaussianBlur(render([uv]), (0, 0), 0.8)        # an edge a bit soft, like a lens
+    err = {}
+    for on in (False, True):
+        df = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "subpixel_corners": on})["candidates"]
+        row = df[df.model_id == "model_1"].iloc[0]
+        err[on] = corner_error_px(np.array(json.loads(row.corners_px)), uv)
+    assert err[True] < 0.5 and err[True] < err[False]
+
+
+# ------------------------------------------------------------------ world frame
+def test_world_tilt_and_frame_pose_input(catalogue):
+    from lampflow.stages.candidates import camera_rotation_in_world, world_tilt_deg
+    model = catalogue["model_1"]
+    T_W_C, T_W_O = camera_pose(35, 5), lamp_pose(0.3, 3.0, 2.2, yaw_deg=20)
+    _, uv = project_lamp(model, T_W_C, T_W_O)
+    img = render([uv])
+    poses = pd.DataFrame([dict(zip(["tx", "ty", "tz", "qx", "qy", "qz", "qw"],
+                                   list(T_W_C[:3, 3]) + list(Rotation.from_matrix(T_W_C[:3, :3]).as_quat())))])
+    # the engine's row gives T_W_D; the extrinsic T_D_C completes T_W_C
+    T_D_C = make_pose(Rotation.from_euler("x", 7, degrees=True).as_matrix(), [0.1, 0, 0])
+    poses_D = poses.copy()
+    T_W_D = T_W_C @ invert(T_D_C)
+    poses_D[["qx", "qy", "qz", "qw"]] = Rotation.from_matrix(T_W_D[:3, :3]).as_quat()
+    assert np.allclose(camera_rotation_in_world(poses_D, T_D_C), T_W_C[:3, :3])
+    assert camera_rotation_in_world(poses.iloc[0:0]) is None and camera_rotation_in_world(None) is None
+    with pytest.raises(ValueError):
+        camera_rotation_in_world(pd.concat([poses, poses_D]))
+    df = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS), poses_D, T_D_C)["candidates"]
+    own = df[df.kept & (df.model_id == "model_1")]
+    assert len(own) and (own.world_tilt_deg < 3).all()
+    no_pose = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS))["candidates"]
+    assert no_pose.world_tilt_deg.isna().all() and no_pose.kept.any()
+    # the same image from a camera pitched 90° further down: the emitter would be a
+    # vertical pane (a window, a monitor); the camera-frame filters keep it, this one does not
+    T_W_C_down = T_W_C @ make_pose(Rotation.from_euler("x", 90, degrees=True).as_matrix(), [0, 0, 0])
+    df = detect_candidates(img, CAM, catalogue, dict(DEFAULT_PARAMS), T_W_C_down)["candidates"]
+    m1 = df[df.model_id == "model_1"]
+    assert not m1.kept.any() and (m1.reason == "world_tilt").any()
+    assert (m1.world_tilt_deg.between(60, 120)).any()
+    off = detect_candidates(img, CAM, catalogue, {**DEFAULT_PARAMS, "world_tilt_max_deg": -1.0}, T_W_C_down)["candidates"]
+    assert off[off.model_id == "model_1"].kept.any()
+    # world_tilt_deg of constructed poses: horizontal facing down 0°, vertical 90°, facing up 180°
+    R_W_C = T_W_C[:3, :3]
+    for ang in (0.0, 90.0, 180.0):
+        R_W_O = Rotation.from_euler("x", 180 - ang, degrees=True).as_matrix()
+        assert world_tilt_deg(make_pose(R_W_C.T @ R_W_O, [0, 0, 3]), R_W_C) == pytest.approx(ang, abs=1e-6)
+    assert filter_reasons(3.0, 0.0, 45.0, 0.5, 2.0, dict(DEFAULT_PARAMS), world_tilt=25.0) == ["world_tilt"]
+
+
+def test_gravity_constrained_pnp_on_a_grazing_lamp(catalogue):
+    from lampflow.stages.candidates import solve_emitter_poses, solve_horizontal_emitter_pose
+    model = catalogue["model_1"]
+    T_W_C = camera_pose(5)
+    T_W_O = lamp_pose(1.0, 9.0, 9.0 * np.tan(np.radians(11)), yaw_deg=30)   # 11° elevation, 9 m
+    T_true, uv = project_lamp(model, T_W_C, T_W_O)
+    R_W_C = T_W_C[:3, :3]
+    T, rms = solve_horizontal_emitter_pose(model.emitter_corners, uv, CAM, R_W_C)
+    assert rms < 1e-6 and np.allclose(T, T_true, atol=1e-6)                  # exact round trip
+    rng = np.random.default_rng(5)
+    err_g, err_u = [], []
+    d_true = np.linalg.norm(T_true[:3, 3])
+    for _ in range(20):
+        noisy = uv + rng.normal(0, 0.4, uv.shape)                            # pixel-level corner noise
+        T, _ = solve_horizontal_emitter_pose(model.emitter_corners, noisy, CAM, R_W_C)
+        err_g.append(np.linalg.norm(T[:3, 3] - T_true[:3, 3]) / d_true)
+        Tu = min(solve_emitter_poses(model.emitter_corners, noisy, CAM), key=lambda s: s[1])[0]
+        err_u.append(np.linalg.norm(Tu[:3, 3] - T_true[:3, 3]) / d_true)   # the better-fitting planar pose
+    # 4 unknowns instead of 6: the same corner noise moves the pose less than half as much
+    assert np.median(err_g) < 0.02 and np.median(err_g) < 0.6 * np.median(err_u)
+    # a ray below the horizon: no horizontal-ceiling solution
+    assert solve_horizontal_emitter_pose(model.emitter_corners, uv, CAM,
+                                         (T_W_C @ make_pose(Rotation.from_euler("x", -60, degrees=True).as_matrix(),
+                                                            [0, 0, 0]))[:3, :3]) is None
