@@ -278,7 +278,10 @@ async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "") -> No
         chunk0 = max(1, min(arr.shape[0] if arr.ndim else 1, (64 << 20) // row_bytes))
         chunks = ((max(1, chunk0),) + tuple(max(1, d) for d in arr.shape[1:])) if arr.ndim else ()
         a = await za.create_array(store=store, name=at(k), shape=arr.shape, dtype=arr.dtype, chunks=chunks if arr.ndim else "auto",
-                                  compressors=ZstdCodec(level=3), fill_value=0)
+                                  compressors=ZstdCodec(level=3), fill_value=0,
+                                  # no all-equal-to-fill test of every chunk before writing it
+                                  # (measured: a quarter of the write time of a tensors frame)
+                                  config={"write_empty_chunks": True})
         if arr.size:
             await a.setitem(Ellipsis, arr)
 
@@ -286,9 +289,41 @@ async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "") -> No
     await asyncio.gather(*(array(k) for k in sorted(tree)))
 
 
-def read_zarr(path: Path, group: str = "") -> ArrayTree:
+class LazyArrayTree(ArrayTree):
+    """An ArrayTree read from zarr whose arrays are decoded on first access: a stage that
+    reads one of a frame's tensors (selection: DT3; refinement: the smoothed DT3) does not
+    pay for decoding the others."""
+
+    _UNREAD = object()
+
+    def __init__(self, arrays: dict, attrs: dict):
+        super().__init__(attrs=attrs)
+        self._arrays = arrays
+        for k in arrays:
+            dict.__setitem__(self, k, self._UNREAD)
+
+    def __getitem__(self, key):
+        v = dict.__getitem__(self, key)
+        if v is self._UNREAD:
+            member = self._arrays.pop(key)
+            v = np.asarray(member[...]).reshape(member.shape)
+            dict.__setitem__(self, key, v)
+        return v
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+    def items(self):
+        return [(k, self[k]) for k in self]
+
+    def values(self):
+        return [self[k] for k in self]
+
+
+def read_zarr(path: Path, group: str = "", lazy: bool = False) -> ArrayTree:
     """zarr v3 group → ArrayTree; with ``group`` only that sub-group, its paths made relative
-    (an absent sub-group reads as an empty tree, as :meth:`ArrayTree.subtree` gives)."""
+    (an absent sub-group reads as an empty tree, as :meth:`ArrayTree.subtree` gives);
+    ``lazy``: a :class:`LazyArrayTree` (arrays decoded when first read)."""
     import zarr
     from zarr.storage import LocalStore
 
@@ -299,8 +334,9 @@ def read_zarr(path: Path, group: str = "") -> ArrayTree:
             root = root[group]
         except KeyError:
             return ArrayTree()
-    tree = ArrayTree(attrs={"": dict(root.attrs)})
-    # an explicit stack, not a recursive closure: that closure would hold ``tree`` in a
+    attrs = {"": dict(root.attrs)}
+    arrays = {}
+    # an explicit stack, not a recursive closure: that closure would hold the arrays in a
     # reference cycle, freed only by the cyclic GC — measured: a per-frame reader kept
     # every frame's arrays of a batch alive (tests/test_engine.py, streamed zarr)
     stack = [("", iter(sorted(root.members(), key=lambda kv: kv[0])))]   # depth first, by name
@@ -314,10 +350,15 @@ def read_zarr(path: Path, group: str = "") -> ArrayTree:
         p = f"{prefix}{name}"
         if isinstance(member, zarr.Group):
             if member.attrs:
-                tree.attrs[p] = dict(member.attrs)
+                attrs[p] = dict(member.attrs)
             stack.append((p + "/", iter(sorted(member.members(), key=lambda kv: kv[0]))))
         else:
-            tree[p] = np.asarray(member[...]).reshape(member.shape)
+            arrays[p] = member
+    if lazy:
+        return LazyArrayTree(arrays, attrs)
+    tree = ArrayTree(attrs=attrs)
+    for p, member in arrays.items():
+        tree[p] = np.asarray(member[...]).reshape(member.shape)
     return tree
 
 

@@ -15,6 +15,7 @@ sees).
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import functools
 import hashlib
 import os
@@ -481,15 +482,15 @@ def _check_outputs(stage: StageSpec, result) -> dict:
 
 
 class _FrameGroups:
-    """A per-frame stage's zarr output read one frame group at a time: a batch's tensors
-    are then never all in memory (measured: the whole-batch read held 4–6 GB per worker on
-    lab frames)."""
+    """A per-frame stage's zarr output read one frame group at a time, each array when the
+    stage first reads it: a batch's tensors are then never all in memory (measured: the
+    whole-batch read held 4–6 GB per worker on lab frames)."""
 
     def __init__(self, path: Path):
         self.path = path
 
     def frame(self, fid: int) -> ArrayTree:
-        return read_zarr(self.path, f"frame_{fid}")
+        return read_zarr(self.path, f"frame_{fid}", lazy=True)
 
 
 def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
@@ -814,9 +815,13 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
                 shutil.copy2(src, tmp / src.name)
             shutil.rmtree(scratch)
     old = reports_dir.with_name(f".{reports_dir.name}.old-{os.getpid()}")
-    if reports_dir.exists():
-        os.replace(reports_dir, old)
-    os.replace(tmp, reports_dir)
+    # two runs publishing into one directory swap it one after the other (without the lock
+    # one could move away the directory the other had just found)
+    with open(reports_dir.with_name(f".{reports_dir.name}.lock"), "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if reports_dir.exists():
+            os.replace(reports_dir, old)
+        os.replace(tmp, reports_dir)
     shutil.rmtree(old, ignore_errors=True)
     return sorted(p for p in reports_dir.rglob("*") if p.is_file())
 

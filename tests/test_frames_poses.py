@@ -113,3 +113,27 @@ def test_parquet_and_files_outputs_round_trip(tmp_path):
     assert read_output(tmp_path, "r", "files") == {"x/y.txt": b"hi", "z.bin": b"\x00"}
     with pytest.raises(ValueError, match="escapes"):
         write_output(tmp_path, "bad", "files", {"../evil": b""})
+
+
+def test_zarr_group_append_and_lazy_read(tmp_path):
+    """Frame groups appended one at a time read back per group, eagerly or lazily (an array
+    is decoded only when read), equal to the tree written."""
+    from lampflow.cache import LazyArrayTree
+
+    rng = np.random.default_rng(1)
+    frames = {f"frame_{i}": ArrayTree({"roi_0/dt3": rng.normal(size=(6, 5, 4)).astype(np.float16),
+                                       "roi_0/segments": rng.normal(size=(3, 4)).astype(np.float32)},
+                                      attrs={"roi_0": {"origin": [i, 2 * i]}}) for i in range(3)}
+    path = tmp_path / "t.zarr"
+    write_zarr(path, ArrayTree())
+    for g, t in frames.items():
+        write_zarr(path, t, group=g)
+    assert read_zarr(path, "frame_9") == {}                      # absent group: empty
+    for g, t in frames.items():
+        eager, lazy = read_zarr(path, g), read_zarr(path, g, lazy=True)
+        assert isinstance(lazy, LazyArrayTree) and list(lazy) == list(eager) == sorted(t)
+        assert lazy.attrs["roi_0"] == eager.attrs["roi_0"] == t.attrs["roi_0"]
+        assert len(lazy._arrays) == 2                             # nothing decoded yet
+        assert np.array_equal(lazy["roi_0/dt3"], t["roi_0/dt3"]) and lazy["roi_0/dt3"].dtype == np.float16
+        assert list(lazy._arrays) == ["roi_0/segments"]           # only what was read
+        assert all(np.array_equal(a, eager[k]) for k, a in lazy.subtree("roi_0").items() for k in [f"roi_0/{k}"])
