@@ -154,7 +154,7 @@ stages:
       offimage_score: 0.6       # score of a point projected outside the image (D2CO)
       runner_up_margin: 1.0     # refine every model whose FDCM cost is within this of the chosen one ([0,1] units): all
       refine_missing_models: true   # also refine catalogue models FDCM had no hypothesis for (depth scaled by emitter size)
-      prune_after_iterations: 0 # >0: all models get this many iterations, only the best prune_keep the rest
+      prune_after_iterations: 0 # >0: all models get this many iterations, only the best prune_keep the rest. Demo, 150 frames, 296 eligible sightings (compiled LM): 0/10/20/30 -> 248/242/244/242 correct ids at 1/0.89/0.76/0.82x CPU per frame: not adopted
       prune_keep: 2
       identify_by: phi_f        # the blob's model maximises phi * coverage F (phi | f | phi_f | phi_r)
       coverage_radius_px: 2.0   # px, an edge within this (similar direction) explains a point / is explained
@@ -167,6 +167,7 @@ stages:
       max_points: 300           # template points per optimisation round (evenly strided)
       min_depth_m: 0.1          # cheirality bound on t_z
       tensor: dt3_smooth        # ROI array the residual reads (dt3_smooth | dt3)
+      optimizer: lm             # compiled trust-region LM (lampflow.d2co._lm_round) | scipy (least_squares trf, the reference: same minima, tests/test_d2co.py)
     code: [stages/refinement.py, lampflow/d2co.py, lampflow/templatedb.py, lampflow/transforms.py]
 
   fusion:

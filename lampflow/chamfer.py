@@ -118,19 +118,24 @@ def minor_offsets(n_bins: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, 
 def detect_segments(image: np.ndarray, min_length_px: float = 0.0) -> np.ndarray:
     """LSD line segments of a greyscale uint8 image: (S, 4) float32 (x0, y0, x1, y1), px of ``image``.
 
-    Pixel centres at integers (the project's convention). OpenCV's LSD runs on the image
-    Gaussian-subsampled by ``scale`` (0.8) and maps back with ``x / scale``, which puts
-    every segment ``0.5 - 0.5 / scale`` = −0.125 px off in x and y (measured on slanted
-    step edges at known sub-pixel positions: −0.123 ± 0.02 px, either polarity; 0.000
-    with scale 1). The centre-preserving map is ``(x_s + 0.5) / scale − 0.5``: that
-    offset is added back.
+    OpenCV's LSD (default scale 0.8) reports a step edge about −0.125 px off in x and y
+    from where the pixel-centres-at-integers convention puts it (it maps the subsampled
+    coordinates back with ``x / scale``; measured: −0.123 ± 0.02 px on slanted step
+    edges, either polarity; 0.000 at scale 1). The offset is deliberately *not* added
+    back: the segments are then rasterised onto the integer pixel grid for the distance
+    transform, which moves each edge by up to ±0.5 px anyway, and the measured end
+    result is better without it — tests/test_refinement.py's two rendered cases, 8
+    perturbed starts each (2 cm / 1.5°): median pose error model_1 2.3 cm with the
+    plain LSD against 4.0 cm with the offset added, model_4 0.68 against 1.13 cm with
+    0 against 2 starts off by > 5 cm (demo survey, every third frame: 8.8 against
+    9.2 cm within 5 m). A sub-pixel distance transform would make the correction
+    count; it is not done.
     """
-    scale = 0.8  # OpenCV's (and LSD's) default
-    lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD, scale)
+    lsd = cv2.createLineSegmentDetector()
     lines = lsd.detect(np.ascontiguousarray(image))[0]
     if lines is None:
         return np.zeros((0, 4), np.float32)
-    segs = np.asarray(lines, np.float32).reshape(-1, 4) + np.float32(0.5 / scale - 0.5)
+    segs = np.asarray(lines, np.float32).reshape(-1, 4)
     if min_length_px > 0:
         segs = segs[np.hypot(segs[:, 2] - segs[:, 0], segs[:, 3] - segs[:, 1]) >= min_length_px]
     return segs

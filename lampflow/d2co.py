@@ -10,10 +10,14 @@ nearest the current pose, where ``(u_i, v_i)`` is the projection of ``p_i`` (fra
 with the camera's distortion), ``θ_i`` the angle of the projected edge at ``p_i``, DT3 the
 orientation-aware distance tensor of the ROI (``lampflow.chamfer``; pixels), looked up
 bilinearly in the image and linearly, cyclically in orientation, and ρ the Huber loss
-(δ = 1 px as in D²CO). The Jacobian is analytic: OpenCV's ``projectPoints`` derivatives of
-each point and of a second point one small step along its 3D edge direction (which gives
-the derivative of θ), chained with the tensor's bilinear spatial and linear orientation
-slopes. Cheirality: ``t_z`` is bounded below so the lamp stays in front of the camera.
+(δ = 1 px as in D²CO). The Jacobian is analytic: the projection derivatives (OpenCV's
+distortion model) of each point and of a second point one small step along its 3D edge
+direction (which gives the derivative of θ), chained with the tensor's bilinear spatial
+and linear orientation slopes. Cheirality: ``t_z`` is bounded below so the lamp stays in
+front of the camera. The optimizer is a compiled (numba) trust-region Levenberg–Marquardt
+(:func:`_lm_round`) that follows scipy's ``least_squares`` trf step for step in what
+matters (robust-loss model, radius rules, tolerances); ``least_squares`` itself with
+``cv2.projectPoints`` derivatives stays as the reference (``optimizer="scipy"``).
 
 The score of a pose is D²CO's (and the paper's eq. in §3.4)
 
@@ -35,10 +39,12 @@ convention) is handled by ``DistanceTensor(angle="normal")``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
 import cv2
+import numba
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -47,6 +53,10 @@ from .camera import Camera
 
 #: A point source gives, for a pose ``T_C_O``, the template view to use and its visible
 #: edge points: ``(view_id, points (N,3) frame O metres, point_dirs (N,3) unit, frame O)``.
+#: Optional fast paths :func:`refine_pose` uses when present: a ``view_of(T_C_O)`` method
+#: (the view id alone), and ``accepts_max_points = True`` when the callable takes a keyword
+#: ``max_points`` and then returns the :func:`subsample` of its points itself (so it need
+#: not copy the ~10⁴ points of a view for the 300 used).
 PointSource = Callable[[np.ndarray], tuple[int, np.ndarray, np.ndarray]]
 
 
@@ -80,7 +90,6 @@ class DistanceTensor:
             raise ValueError("angle must be 'direction' or 'normal'")
         if self.outside_cost is None:
             self.outside_cost = float(self.values.max()) if self.values.size else 0.0
-        self._flat = self.values.ravel()
 
     @property
     def n_bins(self) -> int:
@@ -96,52 +105,18 @@ class DistanceTensor:
         value, d_du, d_dv, d_dtheta : (M,) float64 arrays — the value (px) and its partial
             derivatives (px/px, px/px, px/rad). Outside the ROI: ``outside_cost`` and 0 slopes.
         """
-        N, h, w = self.values.shape
-        theta = np.asarray(theta_dir, float) + (np.pi / 2 if self.angle == "normal" else 0.0)
-        x = np.asarray(u, float) - self.x0
-        y = np.asarray(v, float) - self.y0
-        inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-        xc = np.clip(x, 0, max(w - 1 - 1e-9, 0))
-        yc = np.clip(y, 0, max(h - 1 - 1e-9, 0))
-        ix = np.minimum(np.floor(xc).astype(np.int64), max(w - 2, 0))
-        iy = np.minimum(np.floor(yc).astype(np.int64), max(h - 2, 0))
-        fx, fy = xc - ix, yc - iy
-        ix1 = np.minimum(ix + 1, w - 1)
-        iy1 = np.minimum(iy + 1, h - 1)
-        # Continuous bin coordinate: bin k is centred at (k + 1/2)·π/N.
-        c = np.mod(theta, np.pi) * (N / np.pi) - 0.5
-        cb = np.floor(c)
-        fb = c - cb
-        b0 = np.mod(cb.astype(np.int64), N)
-        b1 = np.mod(b0 + 1, N)
-        hw = h * w
-        F = self._flat
+        u = np.ascontiguousarray(u, np.float64).ravel()
+        v = np.ascontiguousarray(v, np.float64).ravel()
+        th = np.ascontiguousarray(np.broadcast_to(np.asarray(theta_dir, np.float64), u.shape)).ravel()
+        out = np.empty((4, len(u)))
+        _sample_many(self.values, float(self.x0), float(self.y0), self.angle_offset,
+                     float(self.outside_cost), u, v, th, out)
+        return out[0], out[1], out[2], out[3]
 
-        def bilinear(b):
-            base = b * hw
-            v00 = F[base + iy * w + ix].astype(float)
-            v01 = F[base + iy * w + ix1].astype(float)
-            v10 = F[base + iy1 * w + ix].astype(float)
-            v11 = F[base + iy1 * w + ix1].astype(float)
-            top = v00 + fx * (v01 - v00)
-            bot = v10 + fx * (v11 - v10)
-            val = top + fy * (bot - top)
-            ddx = (1 - fy) * (v01 - v00) + fy * (v11 - v10)
-            ddy = bot - top
-            return val, ddx, ddy
-
-        val0, dx0, dy0 = bilinear(b0)
-        val1, dx1, dy1 = bilinear(b1)
-        value = val0 + fb * (val1 - val0)
-        d_du = dx0 + fb * (dx1 - dx0)
-        d_dv = dy0 + fb * (dy1 - dy0)
-        d_dt = (val1 - val0) * (N / np.pi)
-        out = ~inside
-        value[out] = self.outside_cost
-        d_du[out] = 0.0
-        d_dv[out] = 0.0
-        d_dt[out] = 0.0
-        return value, d_du, d_dv, d_dt
+    @property
+    def angle_offset(self) -> float:
+        """Added to an edge-direction angle to get the angle the channels are indexed by."""
+        return np.pi / 2 if self.angle == "normal" else 0.0
 
 
 def project_edges(camera: Camera, R: np.ndarray, t: np.ndarray, points: np.ndarray,
@@ -161,10 +136,13 @@ def project_edges(camera: Camera, R: np.ndarray, t: np.ndarray, points: np.ndarr
     uv : (N,2) px; theta : (N,) rad, image direction angle ``atan2(dv, du)`` of the
     projected edge (not reduced mod π).
     """
-    P = np.asarray(points, float)
-    Q = P @ np.asarray(R, float).T
-    Qd = (P + step_m * np.asarray(dirs, float)) @ np.asarray(R, float).T
-    uv, theta, _, _ = _project_local(camera, np.zeros(3), t, Q, Qd, jacobian=False)
+    P = np.asarray(points, float).reshape(-1, 3)
+    Pd = P + step_m * np.asarray(dirs, float).reshape(-1, 3)
+    if numba_supported(camera):
+        uv, theta, _, _ = _project_compiled(camera, R, t, P, Pd, jacobian=False)
+        return uv, theta
+    R = np.asarray(R, float)
+    uv, theta, _, _ = _project_local(camera, np.zeros(3), t, P @ R.T, Pd @ R.T, jacobian=False)
     return uv, theta
 
 
@@ -195,11 +173,453 @@ def _project_local(camera: Camera, rvec: np.ndarray, tvec: np.ndarray, Q: np.nda
     return uv, theta, J_uv, J_theta
 
 
+# --------------------------------------------------------------------------------------
+# Compiled kernels of the refinement's inner loop (hand-written in numba: per iteration the
+# scipy/OpenCV path spent ~1 ms in Python overhead — trf's bookkeeping, projectPoints'
+# argument marshalling, numpy temporaries for ~300 points — against ~10 µs of arithmetic).
+#
+# Camera parameter vector ``cam`` (16,): fx, fy, cx, cy, then OpenCV's distortion
+# coefficients k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 (missing ones 0). OpenCV's
+# tilted-sensor model (τx, τy, coefficients 13–14) is not implemented: a camera using it
+# is refined by the scipy/OpenCV reference path (:func:`numba_supported`).
+
+#: curvature model of the compiled optimizer (0 scipy's robust-loss correction, 1 IRLS); see
+#: _robust. Measured on tests/test_d2co.py's 30 rendered perturbed starts: 0 converges on 30
+#: (as scipy), IRLS on 21 (its outlier curvature lets the depth drift into a wrong basin).
+LM_CURVATURE = 0
+
+#: least_squares' x_scale of (ω rad, t m), both optimizers
+_X_SCALE = 0.01
+
+#: robust losses, scipy's names → kernel codes (ρ(z), z = (r/δ)², as scipy.optimize.least_squares)
+_LOSSES = {"linear": 0, "huber": 1, "soft_l1": 2, "cauchy": 3, "arctan": 4}
+
+
+def camera_vector(camera: Camera) -> np.ndarray:
+    """``cam`` vector of the kernels (see above) of an OpenCV camera."""
+    d = np.zeros(12)
+    dist = np.asarray(camera.dist, float).ravel()[:12]
+    d[:len(dist)] = dist
+    return np.r_[camera.fx, camera.fy, camera.cx, camera.cy, d].astype(np.float64)
+
+
+def numba_supported(camera: Camera) -> bool:
+    """True when the compiled projection covers the camera's distortion model."""
+    dist = np.asarray(camera.dist, float).ravel()
+    return not (len(dist) > 12 and np.any(dist[12:] != 0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _dt3_at(F, x, y, theta, outside):
+    """DT3 value and slopes (d/dx, d/dy px/px, d/dθ px/rad) at ROI pixel (x, y), angle θ."""
+    N, h, w = F.shape
+    if not (x >= 0.0 and x <= w - 1 and y >= 0.0 and y <= h - 1):
+        return outside, 0.0, 0.0, 0.0
+    ix = min(int(math.floor(x)), max(w - 2, 0))
+    iy = min(int(math.floor(y)), max(h - 2, 0))
+    fx = x - ix
+    fy = y - iy
+    ix1 = min(ix + 1, w - 1)
+    iy1 = min(iy + 1, h - 1)
+    m = theta - math.pi * math.floor(theta / math.pi)
+    c = m * (N / math.pi) - 0.5  # bin k is centred at (k + 1/2)·π/N
+    cb = math.floor(c)
+    fb = c - cb
+    b0 = int(cb)
+    if b0 < 0:
+        b0 += N
+    elif b0 >= N:
+        b0 -= N
+    b1 = b0 + 1 if b0 + 1 < N else 0
+    va, xa, ya = _bilinear(F, b0, ix, iy, ix1, iy1, fx, fy)
+    vb, xb, yb = _bilinear(F, b1, ix, iy, ix1, iy1, fx, fy)
+    return va + fb * (vb - va), xa + fb * (xb - xa), ya + fb * (yb - ya), (vb - va) * (N / math.pi)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear(F, b, ix, iy, ix1, iy1, fx, fy):
+    v00 = F[b, iy, ix]
+    v01 = F[b, iy, ix1]
+    v10 = F[b, iy1, ix]
+    v11 = F[b, iy1, ix1]
+    top = v00 + fx * (v01 - v00)
+    bot = v10 + fx * (v11 - v10)
+    return top + fy * (bot - top), (1 - fy) * (v01 - v00) + fy * (v11 - v10), bot - top
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_many(F, x0, y0, angle_offset, outside, u, v, theta, out):
+    for i in range(u.shape[0]):
+        a, b, c, d = _dt3_at(F, u[i] - x0, v[i] - y0, theta[i] + angle_offset, outside)
+        out[0, i] = a
+        out[1, i] = b
+        out[2, i] = c
+        out[3, i] = d
+
+
+@numba.njit(cache=True, nogil=True)
+def _project(X, Y, Z, cam):
+    """OpenCV's projection (cv2.projectPoints: rational radial, tangential, thin prism) of a
+    camera-frame point and its derivatives ∂(u, v)/∂(X, Y, Z)."""
+    fx, fy = cam[0], cam[1]
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
+    s1, s2, s3, s4 = cam[12], cam[13], cam[14], cam[15]
+    iz = 1.0 / Z if Z != 0.0 else 1.0  # as OpenCV
+    x = X * iz
+    y = Y * iz
+    r2 = x * x + y * y
+    a = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    da = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    if k4 == 0.0 and k5 == 0.0 and k6 == 0.0:  # the usual 5-coefficient model: no division
+        rad, drad = a, da
+    else:
+        b = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        ib = 1.0 / b if b != 0.0 else 1.0
+        rad = a * ib
+        drad = (da * b - a * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) * ib * ib
+    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)
+    sx = s1 + 2 * s2 * r2
+    sy = s3 + 2 * s4 * r2
+    dxd_dx = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x + 2 * x * sx
+    dxd_dy = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + 2 * y * sx
+    dyd_dx = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y + 2 * x * sy
+    dyd_dy = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x + 2 * y * sy
+    # x = X/Z, y = Y/Z
+    du_dx, du_dy = fx * dxd_dx, fx * dxd_dy
+    dv_dx, dv_dy = fy * dyd_dx, fy * dyd_dy
+    return (fx * xd + cam[2], fy * yd + cam[3],
+            du_dx * iz, du_dy * iz, -(du_dx * x + du_dy * y) * iz,
+            dv_dx * iz, dv_dy * iz, -(dv_dx * x + dv_dy * y) * iz)
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_edges_kernel(R, t, P, Pd, cam, uv, theta, J_uv, J_th, want_jac):
+    """Project ``R·P + t`` and ``R·Pd + t``: uv (N,2), edge angle θ (N,), and with
+    ``want_jac`` their derivatives (N,2,6), (N,6) w.r.t. (ω, t) of the left-multiplied small
+    rotation ``Rodrigues(ω)·R`` at ω = 0 (dX/dω = −[R·P]×) and the translation."""
+    for i in range(P.shape[0]):
+        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
+        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
+        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
+        W0 = R[0, 0] * Pd[i, 0] + R[0, 1] * Pd[i, 1] + R[0, 2] * Pd[i, 2]
+        W1 = R[1, 0] * Pd[i, 0] + R[1, 1] * Pd[i, 1] + R[1, 2] * Pd[i, 2]
+        W2 = R[2, 0] * Pd[i, 0] + R[2, 1] * Pd[i, 1] + R[2, 2] * Pd[i, 2]
+        u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
+        ud, vd, b0, b1, b2, d0, d1, d2 = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)
+        eu = ud - u
+        ev = vd - v
+        uv[i, 0] = u
+        uv[i, 1] = v
+        theta[i] = math.atan2(ev, eu)
+        if not want_jac:
+            continue
+        e2 = max(eu * eu + ev * ev, 1e-12)
+        # rows: [Y × a | a] for the point, [W × b | b] for the step point
+        Ju = (Y1 * a2 - Y2 * a1, Y2 * a0 - Y0 * a2, Y0 * a1 - Y1 * a0, a0, a1, a2)
+        Jv = (Y1 * c2 - Y2 * c1, Y2 * c0 - Y0 * c2, Y0 * c1 - Y1 * c0, c0, c1, c2)
+        Jud = (W1 * b2 - W2 * b1, W2 * b0 - W0 * b2, W0 * b1 - W1 * b0, b0, b1, b2)
+        Jvd = (W1 * d2 - W2 * d1, W2 * d0 - W0 * d2, W0 * d1 - W1 * d0, d0, d1, d2)
+        for k in range(6):
+            J_uv[i, 0, k] = Ju[k]
+            J_uv[i, 1, k] = Jv[k]
+            J_th[i, k] = (eu * (Jvd[k] - Jv[k]) - ev * (Jud[k] - Ju[k])) / e2
+
+
+@numba.njit(cache=True, nogil=True)
+def _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, want_jac):
+    """Residuals DT3(u_i, v_i, θ_i) (px) and, with ``want_jac``, their Jacobian (N,6)
+    w.r.t. (ω, t) at ω = 0."""
+    for i in range(P.shape[0]):
+        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
+        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
+        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
+        W0 = R[0, 0] * Pd[i, 0] + R[0, 1] * Pd[i, 1] + R[0, 2] * Pd[i, 2]
+        W1 = R[1, 0] * Pd[i, 0] + R[1, 1] * Pd[i, 1] + R[1, 2] * Pd[i, 2]
+        W2 = R[2, 0] * Pd[i, 0] + R[2, 1] * Pd[i, 1] + R[2, 2] * Pd[i, 2]
+        u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
+        ud, vd, b0, b1, b2, d0, d1, d2 = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)
+        eu = ud - u
+        ev = vd - v
+        val, su, sv, st = _dt3_at(F, u - x0, v - y0, math.atan2(ev, eu) + angle_offset, outside)
+        r[i] = val
+        if not want_jac:
+            continue
+        # chain rule: dr = su·du + sv·dv + st·dθ, dθ = (eu·(dvd − dv) − ev·(dud − du)) / |e|²
+        e2 = max(eu * eu + ev * ev, 1e-12)
+        gu = su + st * ev / e2
+        gv = sv - st * eu / e2
+        gud = -st * ev / e2
+        gvd = st * eu / e2
+        w0 = gu * a0 + gv * c0
+        w1 = gu * a1 + gv * c1
+        w2 = gu * a2 + gv * c2
+        q0 = gud * b0 + gvd * d0
+        q1 = gud * b1 + gvd * d1
+        q2 = gud * b2 + gvd * d2
+        J[i, 0] = Y1 * w2 - Y2 * w1 + W1 * q2 - W2 * q1
+        J[i, 1] = Y2 * w0 - Y0 * w2 + W2 * q0 - W0 * q2
+        J[i, 2] = Y0 * w1 - Y1 * w0 + W0 * q1 - W1 * q0
+        J[i, 3] = w0 + q0
+        J[i, 4] = w1 + q1
+        J[i, 5] = w2 + q2
+
+
+@numba.njit(cache=True, nogil=True)
+def _robust(r, loss, delta, curvature):
+    """Robust cost ½δ²Σρ(z), z = (r/δ)² (scipy's convention), the gradient weights ρ'(z)
+    and the curvature weights of the Gauss–Newton model: with ``curvature`` 0 scipy's
+    (Triggs' correction ρ' + 2zρ'', floored at machine ε — a Huber outlier adds gradient but
+    no curvature), with 1 IRLS's (ρ')."""
+    n = r.shape[0]
+    w = np.empty(n)
+    wc = np.empty(n)
+    cost = 0.0
+    for i in range(n):
+        z = (r[i] / delta) ** 2
+        if loss == 0:
+            rho, d1, d2 = z, 1.0, 0.0
+        elif loss == 1:
+            if z <= 1.0:
+                rho, d1, d2 = z, 1.0, 0.0
+            else:
+                sz = math.sqrt(z)
+                rho, d1, d2 = 2 * sz - 1, 1.0 / sz, -0.5 / (z * sz)
+        elif loss == 2:
+            s = math.sqrt(1 + z)
+            rho, d1, d2 = 2 * (s - 1), 1.0 / s, -0.5 / ((1 + z) * s)
+        elif loss == 3:
+            rho, d1, d2 = math.log1p(z), 1.0 / (1 + z), -1.0 / (1 + z) ** 2
+        else:
+            rho, d1, d2 = math.atan(z), 1.0 / (1 + z * z), -2 * z / (1 + z * z) ** 2
+        cost += rho
+        w[i] = d1
+        wc[i] = d1 if curvature == 1 else max(d1 + 2 * z * d2, 2.220446049250313e-16)
+    return 0.5 * delta * delta * cost, w, wc
+
+
+@numba.njit(cache=True, nogil=True)
+def _normal_equations(r, J, w, wc, A, g):
+    """A = Σ wc·JᵀJ (model curvature), g = Σ w·r·J (the exact gradient of the robust cost)."""
+    A[:, :] = 0.0
+    g[:] = 0.0
+    for i in range(r.shape[0]):
+        for a in range(6):
+            g[a] += w[i] * r[i] * J[i, a]
+            wa = wc[i] * J[i, a]
+            for b in range(a, 6):
+                A[a, b] += wa * J[i, b]
+    for a in range(6):
+        for b in range(a):
+            A[a, b] = A[b, a]
+
+
+@numba.njit(cache=True, nogil=True)
+def _trust_region_step(A, g, Delta, step):
+    """Minimiser of gᵀs + ½sᵀAs subject to |s| ≤ Delta (A symmetric PSD, 6×6): the
+    Gauss–Newton step if it fits, else (A + μI)s = −g with μ > 0 found by bisection on the
+    monotone |s(μ)| = Delta (eigen-decomposition of A, so every trial μ is O(36)).
+    Returns (predicted reduction −(gᵀs + ½sᵀAs), whether the step is on the boundary)."""
+    lam, V = np.linalg.eigh(A)
+    a = V.T @ g
+    lmax = max(lam[5], 0.0)
+    tiny = 1e-12 * lmax + 1e-300
+    inside = True
+    n0 = 0.0
+    for i in range(6):
+        if lam[i] <= tiny:
+            inside = False
+            break
+        n0 += (a[i] / lam[i]) ** 2
+    mu = 0.0
+    if not inside or math.sqrt(n0) > Delta:
+        lo, hi = 0.0, math.sqrt(np.sum(a * a)) / Delta
+        for _ in range(100):
+            mu = 0.5 * (lo + hi)
+            nm = 0.0
+            for i in range(6):
+                nm += (a[i] / (max(lam[i], 0.0) + mu)) ** 2
+            if math.sqrt(nm) > Delta:
+                lo = mu
+            else:
+                hi = mu
+            if hi - lo <= 1e-12 * hi:
+                break
+        mu = hi
+    c = np.empty(6)
+    for i in range(6):
+        c[i] = -a[i] / (max(lam[i], 0.0) + mu)
+    s = V @ c
+    pred = 0.0
+    for i in range(6):
+        step[i] = s[i]
+        pred -= a[i] * c[i] + 0.5 * max(lam[i], 0.0) * c[i] * c[i]
+    return pred, mu > 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotvec_left(w, R):
+    """Rodrigues(w)·R."""
+    th = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if th < 1e-12:
+        s, c = 1.0, 0.5  # sin(θ)/θ, (1 − cos θ)/θ² limits
+    else:
+        s, c = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    Rw = np.eye(3) + s * K + c * (K @ K)
+    return Rw @ R
+
+
+@numba.njit(cache=True, nogil=True)
+def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, min_depth,
+              max_nfev, ftol, xtol, gtol, curvature, x_scale):
+    """Levenberg–Marquardt in trust-region form — scipy's ``least_squares`` ``trf`` step
+    for step (its reference, tests/test_d2co.py) — on one point set, from (R, t).
+
+    Each iteration linearises at the current pose (a small rotation left-multiplied, so
+    the Jacobian is exact at ω = 0 and no Rodrigues derivative is needed) and takes the
+    minimiser of the robust loss's Gauss–Newton model (:func:`_robust`) within the trust
+    radius, in trf's scaled variables: ``x_scale`` for all six, and Coleman–Li's scaling of
+    the bounded ``t_z`` (while the gradient pushes it towards ``min_depth``, its step is
+    scaled by √((t_z − min_depth)/x_scale) and the model gets trf's diagonal term). A step
+    that would cross the bound is cut short of it (trf: step back by θ = max(0.995,
+    1 − |g|)). The radius follows trf: it starts at |x / x_scale / √v|, becomes ¼ of the
+    step when the gain ratio is < ¼ and doubles when > ¾ on the boundary. Function
+    evaluations count against ``max_nfev`` and the termination tests are trf's (gtol on
+    |g·v|∞; per trial step ftol: dF < ftol·F with ratio > ¼, xtol: |step| < xtol·(xtol + |x|),
+    x = (ω accumulated over the round, t)).
+
+    Returns (R, t, status, nfev, njev, cost): status 0 = budget spent, 1 gtol, 2 ftol,
+    3 xtol, 4 ftol and xtol (scipy's codes); cost = ½δ²Σρ.
+    """
+    n = P.shape[0]
+    r = np.empty(n)
+    J = np.empty((n, 6))
+    r_new = np.empty(n)
+    J_new = np.empty((n, 6))
+    A = np.empty((6, 6))
+    A_h = np.empty((6, 6))
+    g = np.empty(6)
+    g_h = np.empty(6)
+    d = np.empty(6)
+    p_h = np.empty(6)
+    step = np.empty(6)
+    omega = np.zeros(3)  # trf's x[:3]: the round's rotation steps, summed
+    eps_b = 1e-10 * max(1.0, abs(min_depth))  # trf starts strictly feasible (make_strictly_feasible)
+    if t[2] - min_depth <= eps_b:
+        t = t.copy()
+        t[2] = min_depth + eps_b
+    _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, True)
+    nfev = 1
+    njev = 1
+    cost, w, wc = _robust(r, loss, delta, curvature)
+    _normal_equations(r, J, w, wc, A, g)
+    # Coleman–Li scaling of t_z (lower bound only), scaled by 1/x_scale as in trf
+    v5 = (t[2] - min_depth) / x_scale if g[5] > 0 else 1.0
+    Delta = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2] / v5) / x_scale
+    if Delta == 0.0:
+        Delta = 1.0
+    status = 0
+    while True:
+        bounded = g[5] > 0
+        v5 = t[2] - min_depth if bounded else 1.0
+        gmax = abs(g[5] * v5)
+        for a in range(5):
+            gmax = max(gmax, abs(g[a]))
+        if gmax < gtol:
+            status = 1
+            break
+        if nfev >= max_nfev:
+            break
+        for a in range(5):
+            d[a] = x_scale
+        d[5] = math.sqrt(v5 / x_scale) * x_scale if bounded else x_scale
+        for a in range(6):
+            g_h[a] = d[a] * g[a]
+            for b in range(6):
+                A_h[a, b] = d[a] * A[a, b] * d[b]
+        if bounded:
+            A_h[5, 5] += g[5] * x_scale
+        theta = max(0.995, 1.0 - gmax)
+        actual = -1.0
+        while actual <= 0 and nfev < max_nfev:
+            pred, on_boundary = _trust_region_step(A_h, g_h, Delta, p_h)
+            for a in range(6):
+                step[a] = d[a] * p_h[a]
+            if step[5] < 0 and t[2] + step[5] <= min_depth:
+                # cut the step short of the bound (trf's strictly feasible step-back)
+                alpha = theta * (t[2] - min_depth) / -step[5]
+                pred = 0.0
+                for a in range(6):
+                    p_h[a] *= alpha
+                    step[a] *= alpha
+                for a in range(6):
+                    Ap = 0.0
+                    for b in range(6):
+                        Ap += A_h[a, b] * p_h[b]
+                    pred -= p_h[a] * (g_h[a] + 0.5 * Ap)
+            R_new = _rotvec_left(step[:3], R)
+            t_new = t + step[3:]
+            # trial point with its Jacobian (only ~20 % dearer than the residuals alone,
+            # cheaper than a second pass after each accepted step)
+            _residuals(F, x0, y0, angle_offset, outside, R_new, t_new, P, Pd, cam, r_new, J_new, True)
+            nfev += 1
+            cost_new, w_new, wc_new = _robust(r_new, loss, delta, curvature)
+            actual = cost - cost_new
+            step_h_norm = math.sqrt(np.sum(p_h * p_h))
+            if pred > 0:
+                ratio = actual / pred
+            elif pred == 0 and actual == 0:
+                ratio = 1.0
+            else:
+                ratio = 0.0
+            if ratio < 0.25:
+                Delta = 0.25 * step_h_norm
+            elif ratio > 0.75 and step_h_norm > 0.95 * Delta:
+                Delta *= 2.0
+            step_norm = math.sqrt(np.sum(step * step))
+            x_norm = math.sqrt(np.sum(omega * omega) + t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+            f_ok = actual < ftol * cost and ratio > 0.25
+            x_ok = step_norm < xtol * (xtol + x_norm)
+            status = 4 if f_ok and x_ok else 2 if f_ok else 3 if x_ok else 0
+            if status != 0:
+                break
+        if actual > 0:
+            R = R_new
+            t = t_new
+            omega += step[:3]
+            r, r_new = r_new, r
+            J, J_new = J_new, J
+            cost = cost_new
+            njev += 1
+            _normal_equations(r, J, w_new, wc_new, A, g)
+        if status != 0 or nfev >= max_nfev:
+            break
+    return R, t, status, nfev, njev, cost
+
+
+def _project_compiled(camera: Camera, R: np.ndarray, t: np.ndarray, P: np.ndarray,
+                      Pd: np.ndarray, jacobian: bool = True):
+    """The compiled kernel's projection of ``R·P + t`` and of ``R·Pd + t`` (points a step
+    along each edge): uv (N,2), theta (N,), and with ``jacobian`` the derivatives of uv
+    (N,2,6) and theta (N,6) w.r.t. (ω, t), ω a small rotation left-multiplying ``R``
+    (at ω = 0: what :func:`_project_local` gives for ``Q = R·P`` with rvec = 0)."""
+    P = np.ascontiguousarray(P, np.float64).reshape(-1, 3)
+    Pd = np.ascontiguousarray(Pd, np.float64).reshape(-1, 3)
+    n = len(P)
+    uv, th = np.empty((n, 2)), np.empty(n)
+    J_uv, J_th = np.empty((n if jacobian else 0, 2, 6)), np.empty((n if jacobian else 0, 6))
+    _project_edges_kernel(np.ascontiguousarray(R, np.float64), np.asarray(t, np.float64).reshape(3),
+                          P, Pd, camera_vector(camera), uv, th, J_uv, J_th, bool(jacobian))
+    return uv, th, (J_uv if jacobian else None), (J_th if jacobian else None)
+
+
 def subsample(n: int, max_points: int) -> np.ndarray:
     """Indices of at most ``max_points`` of ``n`` points, evenly strided (deterministic)."""
     if max_points <= 0 or n <= max_points:
         return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.int64))
+    # strictly increasing for n > max_points (stride > 1), so no duplicates to remove
+    return np.linspace(0, n - 1, max_points).round().astype(np.int64)
 
 
 @dataclass
@@ -225,17 +645,28 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                 point_source: PointSource, *, max_iterations: int = 50,
                 huber_delta: float = 1.0, loss: str = "huber", reselect_every: int = 10,
                 max_points: int = 300, min_depth_m: float = 0.1,
-                direction_step_m: float = 0.01) -> RefineResult:
+                direction_step_m: float = 0.01, optimizer: str = "lm") -> RefineResult:
     """D²CO refinement of ``T_C_O`` on a DT3 tensor (paper §3.4).
 
-    Minimises Σ Huber(DT3(u_i, v_i, θ_i)) over the 6-DoF pose with
-    ``scipy.optimize.least_squares`` (trust-region reflective: it takes a robust loss and
-    the cheirality bound ``t_z ≥ min_depth_m``; plain 'lm' takes neither), with the analytic
-    Jacobian. Points come from ``point_source(T)`` (the template view nearest the current
-    pose); they are re-selected every ``reselect_every`` iterations, when the pose is
-    re-anchored (rotation parametrised as a small rotation vector ω left-multiplying the
-    anchor rotation, about the lamp origin, so no Rodrigues singularity near 180° —
-    ceiling lamps seen from below are near 180° from the camera frame).
+    Minimises Σ ρ(DT3(u_i, v_i, θ_i)) (ρ Huber by default) over the 6-DoF pose subject to
+    the cheirality bound ``t_z ≥ min_depth_m``, with the analytic Jacobian. Points come
+    from ``point_source(T)`` (the template view nearest the current pose); they are
+    re-selected every ``reselect_every`` iterations, when the pose is re-anchored
+    (rotation parametrised as a small rotation vector ω left-multiplying the anchor
+    rotation, about the lamp origin, so no Rodrigues singularity near 180° — ceiling lamps
+    seen from below are near 180° from the camera frame).
+
+    ``optimizer``:
+
+    * ``"lm"`` (default): the compiled Levenberg–Marquardt of :func:`_lm_round` (IRLS
+      robust weights, projected ``t_z`` bound, OpenCV's distortion model), ~20× faster.
+    * ``"scipy"``: ``scipy.optimize.least_squares`` (trust-region reflective, which takes
+      the robust loss and the bound) with ``cv2.projectPoints`` derivatives — the
+      reference the compiled one is tested against (tests/test_d2co.py), and the path
+      for a camera whose distortion the kernel does not cover (:func:`numba_supported`).
+
+    Both count an iteration as a Jacobian evaluation and stop a round on scipy's
+    tolerances (ftol 1e-6, xtol 1e-7, gtol 1e-8) or its evaluation budget.
 
     Parameters
     ----------
@@ -244,12 +675,20 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     T_init : (4,4) initial ``T_C_O`` (from FDCM selection), m.
     point_source : see :data:`PointSource`.
     max_iterations : total iteration budget (D²CO: 50–100).
-    huber_delta : Huber loss threshold, px (D²CO: 1.0).
+    huber_delta : robust loss threshold, px (D²CO: 1.0).
+    loss : ``linear | huber | soft_l1 | cauchy | arctan`` (scipy's definitions).
     reselect_every : iterations between template-view re-selections.
     max_points : at most this many points per round, evenly strided along the template.
     min_depth_m : lower bound of ``t_z`` (cheirality).
     direction_step_m : see :func:`project_edges`.
+    optimizer : ``lm`` | ``scipy`` (see above).
     """
+    if optimizer not in ("lm", "scipy"):
+        raise ValueError(f"optimizer must be lm | scipy, not {optimizer!r}")
+    if loss not in _LOSSES:
+        raise ValueError(f"loss must be one of {sorted(_LOSSES)}, not {loss!r}")
+    compiled = optimizer == "lm" and numba_supported(camera)
+    cam = camera_vector(camera) if compiled else None
     T = np.array(T_init, float)
     if T[2, 3] <= min_depth_m:
         T[2, 3] = min_depth_m + 1e-3
@@ -257,45 +696,42 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     converged = False
     prev_view = None
     view_id, n_pts, cost = -1, 0, float("nan")
+    presampled = bool(getattr(point_source, "accepts_max_points", False))
+    view_of = getattr(point_source, "view_of", None) or (lambda T_: point_source(T_)[0])
     while total < max_iterations:
-        view_id, P, D = point_source(T)
+        view_id, P, D = point_source(T, max_points=max_points) if presampled else point_source(T)
         idx = subsample(len(P), max_points)
         P, D = np.asarray(P, float)[idx], np.asarray(D, float)[idx]
         n_pts = len(P)
         if n_pts == 0:
             break
-        R0 = T[:3, :3].copy()
-        Q = P @ R0.T
-        Qd = (P + direction_step_m * D) @ R0.T
-        cache: dict = {}
-
-        def evaluate(x):
-            key = x.tobytes()
-            if key not in cache:
-                cache.clear()
-                uv, th, J_uv, J_th = _project_local(camera, x[:3], x[3:], Q, Qd)
-                val, du, dv, dt = tensor.sample(uv[:, 0], uv[:, 1], th)
-                J = du[:, None] * J_uv[:, 0] + dv[:, None] * J_uv[:, 1] + dt[:, None] * J_th
-                cache[key] = (val, J)
-            return cache[key]
-
-        x0 = np.concatenate([np.zeros(3), T[:3, 3]])
-        lb = np.array([-np.inf] * 5 + [min_depth_m])
         budget = int(min(reselect_every, max_iterations - total))
-        res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1],
-                            bounds=(lb, np.full(6, np.inf)), method="trf", loss=loss,
-                            f_scale=huber_delta, max_nfev=budget, x_scale=np.r_[[0.01] * 3, [0.01] * 3],
-                            ftol=1e-6, xtol=1e-7, gtol=1e-8)
-        total += int(max(res.njev or 0, 1))
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(res.x[:3]).as_matrix() @ R0
-        T[:3, 3] = res.x[3:]
-        cost = float(2 * res.cost / n_pts)
-        stopped_on_tolerance = res.status > 0
+        if compiled:
+            Pd = np.ascontiguousarray(P + direction_step_m * D)
+            R, t, status, _, njev, c = _lm_round(
+                tensor.values, float(tensor.x0), float(tensor.y0), tensor.angle_offset,
+                float(tensor.outside_cost), np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy(),
+                np.ascontiguousarray(P), Pd, cam, _LOSSES[loss], float(huber_delta),
+                float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE)
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = t
+        else:
+            T, status, njev, c = _scipy_round(tensor, camera, T, P, D, loss, huber_delta,
+                                              min_depth_m, direction_step_m, budget)
+        total += int(max(njev, 1))
+        cost = float(2 * c / n_pts)
+        stopped_on_tolerance = status > 0
+        if not stopped_on_tolerance and njev <= 1:
+            # no step accepted in the whole round: T is unchanged, so every further round
+            # would get the same view and points and repeat this one exactly (a kink of the
+            # piecewise-bilinear DT3 that no descent step gets past) — charge them, skip them
+            total = max(total, max_iterations)
+            break
         if stopped_on_tolerance and view_id == prev_view:
             converged = True
             break
-        if stopped_on_tolerance and point_source(T)[0] == view_id:
+        if stopped_on_tolerance and view_of(T) == view_id:
             converged = True
             break
         prev_view = view_id
@@ -303,24 +739,73 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                         view_id=int(view_id), n_points=int(n_pts))
 
 
+def _scipy_round(tensor: DistanceTensor, camera: Camera, T: np.ndarray, P: np.ndarray,
+                 D: np.ndarray, loss: str, huber_delta: float, min_depth_m: float,
+                 direction_step_m: float, budget: int):
+    """One re-selection round of the reference optimizer (``optimizer="scipy"``):
+    ``least_squares`` trf from ``T`` with ω about the anchor ``T``'s rotation.
+    Returns (T, status, njev, cost ½δ²Σρ)."""
+    R0 = T[:3, :3].copy()
+    Q = P @ R0.T
+    Qd = (P + direction_step_m * D) @ R0.T
+    cache: dict = {}
+
+    def evaluate(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            uv, th, J_uv, J_th = _project_local(camera, x[:3], x[3:], Q, Qd)
+            val, du, dv, dt = tensor.sample(uv[:, 0], uv[:, 1], th)
+            J = du[:, None] * J_uv[:, 0] + dv[:, None] * J_uv[:, 1] + dt[:, None] * J_th
+            cache[key] = (val, J)
+        return cache[key]
+
+    x0 = np.concatenate([np.zeros(3), T[:3, 3]])
+    lb = np.array([-np.inf] * 5 + [min_depth_m])
+    res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1],
+                        bounds=(lb, np.full(6, np.inf)), method="trf", loss=loss,
+                        f_scale=huber_delta, max_nfev=budget, x_scale=np.full(6, _X_SCALE),
+                        ftol=1e-6, xtol=1e-7, gtol=1e-8)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(res.x[:3]).as_matrix() @ R0
+    T[:3, 3] = res.x[3:]
+    return T, int(res.status), int(res.njev or 0), float(res.cost)
+
+
 @dataclass
 class ImageGradient:
     """Scharr gradient of a greyscale frame for scoring.
 
-    ``direction`` (H,W) rad = atan2(g_v, g_u); ``magnitude`` (H,W) the normalised
-    magnitude: intensity slope per pixel with intensities scaled to [0, 1].
+    ``gx``, ``gy`` (H,W) the normalised gradient: intensity slope per pixel with
+    intensities scaled to [0, 1]; ``magnitude`` (H,W) its norm; ``direction`` (H,W) rad =
+    atan2(g_v, g_u), computed on first access — scoring and the edge map only need it at
+    a few thousand pixels (:meth:`direction_at`), and the whole-frame arctan2 was a third
+    of the per-frame cost of the stage.
     """
 
-    direction: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
     magnitude: np.ndarray
 
     @classmethod
     def from_image(cls, image: np.ndarray) -> "ImageGradient":
         img = np.asarray(image, np.float32) / 255.0
-        # The Scharr kernel's response to a unit ramp is 32: divide to get the slope per px.
-        gx = cv2.Scharr(img, cv2.CV_32F, 1, 0) / 32.0
-        gy = cv2.Scharr(img, cv2.CV_32F, 0, 1) / 32.0
-        return cls(direction=np.arctan2(gy, gx), magnitude=np.hypot(gx, gy))
+        # The Scharr kernel's response to a unit ramp is 32: scale to get the slope per px.
+        gx = cv2.Scharr(img, cv2.CV_32F, 1, 0)
+        gy = cv2.Scharr(img, cv2.CV_32F, 0, 1)
+        gx /= 32.0  # exact (a power of two)
+        gy /= 32.0
+        return cls(gx=gx, gy=gy, magnitude=np.hypot(gx, gy))
+
+    @property
+    def direction(self) -> np.ndarray:
+        if getattr(self, "_direction", None) is None:
+            self._direction = np.arctan2(self.gy, self.gx)
+        return self._direction
+
+    def direction_at(self, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``direction[v, u]`` at integer pixels, without the whole-frame arctan2."""
+        return np.arctan2(self.gy[v, u], self.gx[v, u])
 
 
 def score_points(gradient: ImageGradient, uv: np.ndarray, theta_dir: np.ndarray, *,
@@ -344,7 +829,7 @@ def score_points(gradient: ImageGradient, uv: np.ndarray, theta_dir: np.ndarray,
         mag = cv2.remap(gradient.magnitude, ui.astype(np.float32).reshape(-1, 1),
                         vi.astype(np.float32).reshape(-1, 1), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE).ravel()
-        g = gradient.direction[np.rint(vi).astype(int), np.rint(ui).astype(int)]
+        g = gradient.direction_at(np.rint(vi).astype(int), np.rint(ui).astype(int))
         n = theta_dir[inside] + np.pi / 2
         s_in = np.abs(np.cos(g - n))
         s_in[mag <= grad_threshold] = 0.0
@@ -393,10 +878,10 @@ class EdgeMap:
     def from_image(cls, image: np.ndarray, gradient: ImageGradient, low: float = 0.02,
                    high: float = 0.05, n_bins: int = 8) -> "EdgeMap":
         img = np.ascontiguousarray(image, np.uint8)
-        e = cv2.Canny(img, low * 255 * 8, high * 255 * 8, L2gradient=True) > 0
-        theta = np.mod(gradient.direction + np.pi / 2, np.pi)
-        b = np.minimum((theta * (n_bins / np.pi)).astype(np.int16), n_bins - 1).astype(np.int8)
-        b[~e] = -1
+        ev, eu = np.nonzero(cv2.Canny(img, low * 255 * 8, high * 255 * 8, L2gradient=True))
+        theta = np.mod(gradient.direction_at(ev, eu) + np.pi / 2, np.pi)  # at edge pixels only
+        b = np.full(img.shape[:2], -1, np.int8)
+        b[ev, eu] = np.minimum((theta * (n_bins / np.pi)).astype(np.int16), n_bins - 1).astype(np.int8)
         return cls(bins=b, n_bins=int(n_bins))
 
 
@@ -423,11 +908,119 @@ class Coverage:
     n_edges: int
 
 
+def region_edge_pixels(edges: EdgeMap, region: np.ndarray) -> np.ndarray:
+    """(E, 3) int64 ``(v, u, bin)`` of the image edge pixels inside the polygon ``region``
+    (M,2) px — what :func:`edge_coverage`'s recall counts; computed once per blob and
+    passed to it for every model compared."""
+    H, W = edges.bins.shape
+    rr = np.rint(np.asarray(region, float)).astype(np.int64).reshape(-1, 2)
+    if len(rr) == 0:
+        return np.zeros((0, 3), np.int64)
+    x0, y0 = max(0, int(rr[:, 0].min())), max(0, int(rr[:, 1].min()))
+    x1, y1 = min(W, int(rr[:, 0].max()) + 1), min(H, int(rr[:, 1].max()) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 3), np.int64)
+    crop = edges.bins[y0:y1, x0:x1]
+    mask = np.zeros(crop.shape, np.uint8)
+    cv2.fillConvexPoly(mask, (rr - [x0, y0]).astype(np.int32).reshape(-1, 1, 2), 1)
+    ev, eu = np.nonzero((mask > 0) & (crop >= 0))
+    return np.stack([ev + y0, eu + x0, crop[ev, eu].astype(np.int64)], axis=1).astype(np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _bins_near(bins, oy, ox, pv, pu, pb, n_bins, radius):
+    # For each query pixel (pv, pu) (frame px) of bin pb: is a pixel of ``bins`` (origin
+    # (oy, ox), −1 = none) of the same or an adjacent (cyclic) bin within ``radius`` px?
+    # The same test as the exact Euclidean distance transform per bin (DIST_MASK_PRECISE)
+    # ≤ radius, by scanning the (2R+1)² window: 16 transforms per model were most of the
+    # coverage's cost.
+    h, w = bins.shape
+    R = int(math.floor(radius))
+    r2 = radius * radius
+    out = np.zeros(pv.shape[0], np.bool_)
+    for k in range(pv.shape[0]):
+        y = pv[k] - oy
+        x = pu[k] - ox
+        b = pb[k]
+        hit = False
+        for dy in range(-R, R + 1):
+            yy = y + dy
+            if yy < 0 or yy >= h:
+                continue
+            for dx in range(-R, R + 1):
+                xx = x + dx
+                if xx < 0 or xx >= w or dx * dx + dy * dy > r2:
+                    continue
+                c = bins[yy, xx]
+                if c < 0:
+                    continue
+                d = abs(int(c) - b) % n_bins
+                if min(d, n_bins - d) <= 1:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[k] = hit
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _raster(h, w, oy, ox, pv, pu, pb):
+    # model points → a bin map (origin (oy, ox)); a later point overwrites an earlier one
+    # on the same pixel, as numpy's fancy assignment does
+    out = np.full((h, w), -1, np.int8)
+    for k in range(pv.shape[0]):
+        y = pv[k] - oy
+        x = pu[k] - ox
+        if 0 <= y < h and 0 <= x < w:
+            out[y, x] = pb[k]
+    return out
+
+
 def edge_coverage(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region: np.ndarray,
-                  radius_px: float = 2.0) -> Coverage:
+                  radius_px: float = 2.0, region_pixels: np.ndarray | None = None) -> Coverage:
     """Coverage of projected model points ``uv`` (N,2) px with directions ``theta_dir`` (rad)
     against the image edges inside the polygon ``region`` (M,2) px (the lamp's image region,
-    common to every model compared for a blob)."""
+    common to every model compared for a blob). ``region_pixels``: that region's
+    :func:`region_edge_pixels`, if the caller holds them (else computed here).
+
+    A model point counts at its nearest pixel (points off the image do not count); a point
+    and an edge pixel match when their orientation bins are equal or adjacent and their
+    pixel centres are within ``radius_px`` (:func:`_edge_coverage_dt` is the same by
+    per-bin distance transforms, the definition the tests check this against)."""
+    H, W = edges.bins.shape
+    B = edges.n_bins
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if len(uv) == 0:
+        return Coverage(0.0, 0.0, 0.0, 0)
+    pu = np.rint(uv[:, 0]).astype(np.int64)
+    pv = np.rint(uv[:, 1]).astype(np.int64)
+    inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+    if not inside.any():
+        return Coverage(0.0, 0.0, 0.0, 0)
+    pb = np.minimum((np.mod(np.asarray(theta_dir, float), np.pi) * (B / np.pi)).astype(np.int64), B - 1)
+    pu, pv, pb = pu[inside], pv[inside], pb[inside]
+    prec = float(np.mean(_bins_near(edges.bins, 0, 0, pv, pu, pb, B, float(radius_px))))
+    rp = region_edge_pixels(edges, region) if region_pixels is None else region_pixels
+    if len(rp) == 0:
+        rec = 1.0
+    else:
+        m = int(np.floor(radius_px)) + 1
+        y0, x0 = max(0, int(rp[:, 0].min()) - m), max(0, int(rp[:, 1].min()) - m)
+        y1, x1 = min(H, int(rp[:, 0].max()) + m + 1), min(W, int(rp[:, 1].max()) + m + 1)
+        model = _raster(y1 - y0, x1 - x0, y0, x0, pv, pu, pb)
+        rec = float(np.mean(_bins_near(model, y0, x0, np.ascontiguousarray(rp[:, 0]),
+                                       np.ascontiguousarray(rp[:, 1]), np.ascontiguousarray(rp[:, 2]),
+                                       B, float(radius_px))))
+    f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
+    return Coverage(prec, rec, f, int(len(rp)))
+
+
+def _edge_coverage_dt(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region: np.ndarray,
+                      radius_px: float = 2.0) -> Coverage:
+    """:func:`edge_coverage` by per-bin distance transforms of a crop (its first
+    implementation, 16 ``cv2.distanceTransform`` per model): the reference the window scan
+    is tested against."""
     H, W = edges.bins.shape
     B = edges.n_bins
     pad = int(np.ceil(radius_px)) + 2

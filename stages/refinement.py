@@ -37,7 +37,9 @@ The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F); the dete
 accepted when φ ≥ ``score_threshold`` and F ≥ ``coverage_threshold``. Optional
 coarse-to-fine over models (``prune_after_iterations`` > 0): every model gets that many
 iterations, only the best ``prune_keep`` by the identification score get the rest
-(measured on the demo: 0.58× the time, one identification in 98 lost — off by default).
+(measured on the demo survey with the compiled optimizer, 296 eligible sightings: 10, 20
+or 30 iterations before pruning cost 4–6 correct identifications of 248 for 0.76–0.89×
+the CPU time — off by default).
 
 Output ``detections`` (parquet), one row per blob that had at least one selected model
 (docs/CONTRACTS.md §4):
@@ -67,6 +69,7 @@ from __future__ import annotations
 import json
 
 import cv2
+import numba
 import numpy as np
 import pandas as pd
 from shapely import contains_xy
@@ -75,8 +78,9 @@ from shapely.geometry import Polygon
 from lampflow.artifacts import ArrayTree
 from lampflow.camera import Camera
 from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, edge_coverage,
-                           project_edges, refine_pose, score_points)
-from lampflow.templatedb import nearest_views, view_slice
+                           project_edges, refine_pose, region_edge_pixels, score_points,
+                           subsample)
+from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row
 
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
@@ -116,6 +120,8 @@ class TemplateViews:
         if emitter_xy is not None and len(emitter_xy) >= 3:
             poly = Polygon(np.asarray(emitter_xy, float)[:, :2]).buffer(-float(emitter_margin_m))
             self.emitter = poly if not poly.is_empty else None
+        self._dirs = np.ascontiguousarray(self.model["view_dir_O"], float)
+        self._ring = _simple_ring(self.emitter) if self.emitter is not None else None
 
     def view(self, v: int):
         if v not in self._views:
@@ -125,16 +131,39 @@ class TemplateViews:
             self._views[v] = (pts[keep], dirs[keep])
         return self._views[v]
 
-    def __call__(self, T_C_O: np.ndarray):
-        v = int(nearest_views(self.model, T_C_O, k=1)[0][0])
+    def nearest_view(self, T_C_O: np.ndarray) -> int:
+        """``nearest_views(…, k=1)`` without the sort: the first view of largest cosine
+        (what the stable argsort puts first)."""
+        return int(np.argmax(self._dirs @ camera_dir_O(T_C_O)))
+
+    accepts_max_points = True  # see lampflow.d2co.PointSource
+
+    def view_of(self, T_C_O: np.ndarray) -> int:
+        return self.nearest_view(T_C_O)
+
+    def __call__(self, T_C_O: np.ndarray, max_points: int = 0):
+        """``(view_id, points, dirs)``; with ``max_points`` > 0 only
+        ``lampflow.d2co.subsample`` of them (the same points, without copying the rest)."""
+        v = self.nearest_view(T_C_O)
         pts, dirs = self.view(v)
+        idx = None
         if self.emitter is not None and len(pts):
-            keep = ~behind_emitter(pts, T_C_O, self.emitter)
-            pts, dirs = pts[keep], dirs[keep]
-        return v, pts, dirs
+            c = -T_C_O[:3, :3].T @ T_C_O[:3, 3]
+            if self._ring is not None:  # the compiled path of behind_emitter, as kept indices
+                idx = _visible_ring(pts, c, 1e-3, self._ring) if c[2] > 0 else None
+            else:
+                idx = np.flatnonzero(~behind_emitter(pts, T_C_O, self.emitter))
+        n = len(pts) if idx is None else len(idx)
+        if 0 < max_points < n:
+            sub = subsample(n, max_points)
+            idx = sub if idx is None else idx[sub]
+        if idx is None:
+            return v, pts, dirs
+        return v, pts[idx], dirs[idx]
 
 
-def behind_emitter(points_O: np.ndarray, T_C_O: np.ndarray, emitter, eps_m: float = 1e-3) -> np.ndarray:
+def behind_emitter(points_O: np.ndarray, T_C_O: np.ndarray, emitter, eps_m: float = 1e-3,
+                   ring: np.ndarray | None = None) -> np.ndarray:
     """Mask of points seen *through* the emitter polygon (frame O, z = 0) from the camera.
 
     The lit emitter is the brightest, usually saturated, surface in view (what the
@@ -144,19 +173,71 @@ def behind_emitter(points_O: np.ndarray, T_C_O: np.ndarray, emitter, eps_m: floa
     camera to it crosses z = 0 inside the emitter polygon (shrunk by a margin, so the
     opening's rim stays): louvre blades' bottom edges lie on the plane itself. The template views'
     depth test cannot know this: in the mesh the emitter of a louvred luminaire is an
-    opening.
+    opening. ``ring``: the polygon's exterior ring (:func:`_simple_ring`), if the caller
+    holds it already.
     """
     c = -T_C_O[:3, :3].T @ T_C_O[:3, 3]
     P = np.asarray(points_O, float)
+    if c[2] <= 0:
+        return np.zeros(len(P), bool)
+    ring = _simple_ring(emitter) if ring is None else ring
+    if ring is not None:
+        return _behind_ring(np.ascontiguousarray(P), c, float(eps_m), ring)
     above = P[:, 2] < eps_m
     out = np.zeros(len(P), bool)
-    if c[2] <= 0 or not above.any():
+    if not above.any():
         return out
     Pa = P[above]
     s = c[2] / (c[2] - Pa[:, 2])
     x = c[0] + s * (Pa[:, 0] - c[0])
     y = c[1] + s * (Pa[:, 1] - c[1])
     out[above] = contains_xy(emitter, x, y)
+    return out
+
+
+def _simple_ring(poly):
+    """(M, 2) exterior ring of a polygon without holes (``None`` otherwise: use shapely)."""
+    if getattr(poly, "geom_type", "") != "Polygon" or len(poly.interiors):
+        return None
+    return np.ascontiguousarray(np.asarray(poly.exterior.coords, float)[:, :2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _visible_ring(P, c, eps, ring):
+    # indices of the points _behind_ring does not hide (np.flatnonzero(~mask) in one pass)
+    hidden = _behind_ring(P, c, eps, ring)
+    out = np.empty(P.shape[0], np.int64)
+    n = 0
+    for k in range(P.shape[0]):
+        if not hidden[k]:
+            out[n] = k
+            n += 1
+    return out[:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _behind_ring(P, c, eps, ring):
+    # behind_emitter for a polygon without holes, in one pass: even–odd crossing test of
+    # each ray's z = 0 crossing. Hand-written: shapely's contains_xy (plus numpy masks) on
+    # the ~10⁴ points of a view, once per optimizer round, cost more than the optimizer.
+    # A point exactly on the ring may go either way (shapely: outside); the ring is the
+    # emitter shrunk by a margin, which template points do not lie on.
+    out = np.zeros(P.shape[0], np.bool_)
+    m = ring.shape[0] - 1
+    for k in range(P.shape[0]):
+        if not P[k, 2] < eps:
+            continue
+        s = c[2] / (c[2] - P[k, 2])
+        x = c[0] + s * (P[k, 0] - c[0])
+        y = c[1] + s * (P[k, 1] - c[1])
+        inside = False
+        for i in range(m):
+            yi, yj = ring[i, 1], ring[i + 1, 1]
+            if (yi > y) != (yj > y):
+                xi, xj = ring[i, 0], ring[i + 1, 0]
+                if x < xi + (y - yi) * (xj - xi) / (yj - yi):
+                    inside = not inside
+        out[k] = inside
     return out
 
 
@@ -213,18 +294,34 @@ def elevation_deg(T_C_O: np.ndarray) -> float:
     return float(np.degrees(np.arcsin(min(1.0, abs(cam_O[2]) / max(np.linalg.norm(cam_O), 1e-12)))))
 
 
-def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str):
-    """The DT3 of the ROI holding ``blob_id`` (``None`` if there is none)."""
+def _roi_of_blob(rois: pd.DataFrame) -> dict:
+    """blob id → the first ROI row (in table order) whose ``blob_ids`` hold it."""
+    out: dict = {}
     for r in rois.itertuples(index=False):
         ids = json.loads(r.blob_ids) if isinstance(r.blob_ids, str) else list(r.blob_ids)
-        if int(blob_id) in [int(i) for i in ids]:
-            name = f"roi_{int(r.roi_id)}/{key}"
-            if name not in tensors:
-                name = f"roi_{int(r.roi_id)}/dt3"
-            if name not in tensors:
-                return None
-            return DistanceTensor(np.asarray(tensors[name]), x0=float(r.x0), y0=float(r.y0))
-    return None
+        for i in ids:
+            out.setdefault(int(i), r)
+    return out
+
+
+def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str,
+                cache: dict | None = None):
+    """The DT3 of the ROI holding ``blob_id`` (``None`` if there is none); ``cache`` (per
+    frame) keeps the blob → ROI map and each ROI's tensor for the other blobs it holds."""
+    cache = {} if cache is None else cache
+    if "_roi_of_blob" not in cache:
+        cache["_roi_of_blob"] = _roi_of_blob(rois)
+    r = cache["_roi_of_blob"].get(int(blob_id))
+    if r is None:
+        return None
+    name = f"roi_{int(r.roi_id)}/{key}"
+    if name not in tensors:
+        name = f"roi_{int(r.roi_id)}/dt3"
+    if name not in tensors:
+        return None
+    if name not in cache:
+        cache[name] = DistanceTensor(np.asarray(tensors[name]), x0=float(r.x0), y0=float(r.y0))
+    return cache[name]
 
 
 def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient, score_opt: dict) -> dict:
@@ -240,8 +337,10 @@ def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
     the blob's lamp region: the convex hull of every refined model's projection."""
     allp = np.concatenate([v["uv"] for v in results.values() if len(v["uv"])] or [np.zeros((0, 2))])
     region = cv2.convexHull(allp.astype(np.float32)).reshape(-1, 2).astype(float) if len(allp) >= 3 else None
+    pixels = region_edge_pixels(edges, region) if region is not None else None  # once per blob
     for v in results.values():
-        cov = (edge_coverage(edges, v["uv"], v["th"], region, float(params.get("coverage_radius_px", 2.0)))
+        cov = (edge_coverage(edges, v["uv"], v["th"], region, float(params.get("coverage_radius_px", 2.0)),
+                             region_pixels=pixels)
                if region is not None and len(v["uv"]) else Coverage(0.0, 0.0, 0.0, 0))
         v["cov"] = cov
         v["id"] = identification_score(v["phi"], cov, str(params.get("identify_by", "phi_f")))
@@ -268,8 +367,9 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         ``coverage_radius_px``, ``coverage_bins``, ``edge_low``/``edge_high`` (Canny, same
         units as ``grad_threshold``), ``exclude_suspension``, ``exclude_behind_emitter``,
         ``reselect_every`` (iterations), ``max_points``, ``min_depth_m``, ``tensor``
-        (which ROI array: ``dt3_smooth`` or ``dt3``). Missing optional keys take the
-        shipped defaults (pipeline.yaml).
+        (which ROI array: ``dt3_smooth`` or ``dt3``), ``optimizer`` (``lm`` | ``scipy``,
+        see ``lampflow.d2co.refine_pose``), ``prune_after_iterations``/``prune_keep``.
+        Missing optional keys take the shipped defaults (pipeline.yaml).
 
     Returns
     -------
@@ -291,16 +391,19 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                loss=str(params.get("loss", "huber")),
                reselect_every=int(params["reselect_every"]),
                max_points=int(params["max_points"]),
-               min_depth_m=float(params["min_depth_m"]))
+               min_depth_m=float(params["min_depth_m"]),
+               optimizer=str(params.get("optimizer", "lm")))
     score_opt = dict(grad_threshold=float(params["grad_threshold"]),
                      offimage_score=float(params["offimage_score"]))
     rows = []
+    roi_tensors: dict = {}
+    # one stable sort for all blobs: groupby keeps that order within each blob
+    sel = sel.sort_values(["rank", "model_id"], kind="stable")
     for blob_id, group in sel.groupby("blob_id", sort=True):
-        group = group.sort_values(["rank", "model_id"], kind="stable")
         chosen = group.iloc[0]
         margin = float(params["runner_up_margin"])
         todo = group[group["cost"].to_numpy(float) <= float(chosen["cost"]) + margin]
-        tensor = _roi_tensor(int(blob_id), rois, tensors, str(params["tensor"]))
+        tensor = _roi_tensor(int(blob_id), rois, tensors, str(params["tensor"]), roi_tensors)
         base = {"blob_id": int(blob_id), "fdcm_model_id": str(chosen["model_id"])}
         if tensor is None:
             T = pose_from_row(chosen)

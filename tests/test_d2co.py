@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 
 from lampflow import chamfer
 from lampflow.camera import Camera
-from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, _project_local, edge_coverage,
-                           project_edges, refine_pose, score_points, score_pose)
+from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, _edge_coverage_dt,
+                           _project_compiled, _project_local, edge_coverage, project_edges,
+                           refine_pose, region_edge_pixels, score_points, score_pose)
 from lampflow.transforms import make_pose, rotation_angle_deg
 
 CAM = Camera(K=np.array([[620.0, 0, 400], [0, 620.0, 300], [0, 0, 1]]), width=800, height=600,
@@ -134,6 +135,77 @@ def test_projection_jacobian_matches_finite_differences():
     np.testing.assert_allclose(np.cos(th1 - np.arctan2(d[:, 1], d[:, 0])), 1, atol=1e-3)
 
 
+@pytest.mark.parametrize("dist", [
+    [-0.05, 0.01, 0.001, -0.002, 0.003],                                   # k1 k2 p1 p2 k3
+    [-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005],                 # + rational k4..k6
+    [-0.2, 0.05, 0.001, -0.002, 0.01, 0.02, -0.01, 0.005, 0.001, -0.002, 0.003, 0.0005],  # + thin prism
+])
+def test_compiled_projection_matches_opencv(dist):
+    """The optimizer's compiled projection (values, edge angles and analytic Jacobian)
+    against cv2.projectPoints: its rvec derivative at rvec = 0 of the rotated points is
+    exactly the left-multiplied small rotation the compiled optimizer linearises."""
+    cam = Camera(K=np.array([[620.0, 0, 400], [0, 610.0, 300], [0, 0, 1]]), width=800, height=600,
+                 dist=np.array(dist))
+    rng = np.random.default_rng(3)
+    R = Rotation.from_euler("xyz", [165, 12, 35], degrees=True).as_matrix()
+    t = np.array([0.3, -0.2, 2.5])
+    P = rng.uniform(-0.6, 0.6, (400, 3))
+    D = rng.normal(size=(400, 3))
+    D /= np.linalg.norm(D, axis=1)[:, None]
+    Pd = P + 0.01 * D
+    uv, th, J_uv, J_th = _project_compiled(cam, R, t, P, Pd)
+    rvec, _ = cv2.Rodrigues(R)
+    ref_uv, _ = cv2.projectPoints(P.reshape(-1, 1, 3), rvec, t, cam.K, cam.dist)
+    np.testing.assert_allclose(uv, ref_uv.reshape(-1, 2), atol=1e-8)
+    uv0, th0, J_uv0, J_th0 = _project_local(cam, np.zeros(3), t, P @ R.T, Pd @ R.T)
+    np.testing.assert_allclose(uv, uv0, atol=1e-8)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (th - th0))), 0, atol=1e-9)
+    np.testing.assert_allclose(J_uv, J_uv0, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(J_th, J_th0, rtol=1e-9, atol=1e-9)
+    assert np.abs(J_uv[:, :, :3]).max() > 100  # rotation columns are exercised (px/rad)
+
+
+def test_compiled_optimizer_reaches_the_scipy_minimum():
+    """scipy's least_squares (trf, Huber, t_z bound) is the reference: from the same
+    perturbed starts the compiled trust-region optimizer ends at the same cost and pose
+    (it follows trf's steps: same model, scaling, radius rules and tolerances)."""
+    P, D = lamp_edges()
+    rel, d_t, d_r, n_moved = [], [], [], 0
+    for seed in range(3):
+        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+        _, dt = tensor_for(draw_frame(T, seed=seed), T)
+        rng = np.random.default_rng(100 + seed)
+        for _ in range(3):
+            T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
+            a = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=50, optimizer="lm")
+            b = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=50, optimizer="scipy")
+            rel.append(abs(a.cost - b.cost) / b.cost)
+            d_t.append(np.linalg.norm(a.T_C_O[:3, 3] - b.T_C_O[:3, 3]))
+            d_r.append(rotation_angle_deg(a.T_C_O[:3, :3], b.T_C_O[:3, :3]))
+            n_moved += b.cost < 0.6  # started several px off (cost ≫ the minimum's)
+    assert n_moved >= 7
+    # measured: cost within 0.25 %, pose within 4 mm (depth: weakly observable) / 0.2°,
+    # half of the runs identical to 0.1 mm
+    assert max(rel) < 0.005, rel
+    assert np.median(d_t) < 0.0005 and max(d_t) < 0.006, d_t
+    assert np.median(d_r) < 0.03 and max(d_r) < 0.3, d_r
+
+
+def test_compiled_optimizer_honours_the_depth_bound():
+    """The cheirality bound t_z ≥ min_depth_m: a lamp at 1.00 m refined from 1.06 m ends
+    at its depth without the bound and on the bound (1.03 m) with it — in both optimizers."""
+    T = true_pose(t=(0.05, 0.0, 1.0))
+    _, dt = tensor_for(draw_frame(T), T)
+    P, D = lamp_edges()
+    T0 = T.copy()
+    T0[2, 3] = 1.06
+    for opt in ("lm", "scipy"):
+        free = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), min_depth_m=0.1, optimizer=opt)
+        assert abs(free.T_C_O[2, 3] - 1.0) < 0.005
+        bound = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), min_depth_m=1.03, optimizer=opt)
+        assert 1.03 - 1e-12 <= bound.T_C_O[2, 3] < 1.031
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_refinement_converges_back_from_perturbed_pose(seed):
     T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
@@ -211,3 +283,29 @@ def test_coverage_sees_a_smaller_model_that_fits_inside_the_lamp():
     T_off[:3, 3] += [0.015, 0.0, 0.0]
     uv_o, th_o = project_edges(CAM, T_off[:3, :3], T_off[:3, 3], P, D)
     assert edge_coverage(edges, uv_o, th_o, region).f < full.f - 0.2
+
+
+def test_coverage_window_scan_equals_the_distance_transform_definition():
+    """edge_coverage (window scan over Canny pixels) gives exactly the per-bin distance
+    transform result, for the true model, a partial one and a shifted pose, at several radii."""
+    T = true_pose()
+    img = draw_frame(T)
+    edges = EdgeMap.from_image(img, ImageGradient.from_image(img))
+    P, D = lamp_edges()
+    uv, th = project_edges(CAM, T[:3, :3], T[:3, 3], P, D)
+    region = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
+    pixels = region_edge_pixels(edges, region)
+    assert len(pixels) > 500
+    T_off = T.copy()
+    T_off[:3, 3] += [0.01, -0.005, 0.0]
+    uv_o, th_o = project_edges(CAM, T_off[:3, :3], T_off[:3, 3], P, D)
+    half = P[:, 0] > 0
+    n_differs = 0
+    for u, t_ in ((uv, th), (uv[half], th[half]), (uv_o, th_o), (uv_o + [395.0, 0.0], th_o)):
+        for radius in (1.0, 1.5, 2.0, 3.0):
+            a = edge_coverage(edges, u, t_, region, radius, region_pixels=pixels)
+            b = _edge_coverage_dt(edges, u, t_, region, radius)
+            assert (a.precision, a.recall, a.n_edges) == (b.precision, b.recall, b.n_edges)
+            assert a == edge_coverage(edges, u, t_, region, radius)
+            n_differs += a.precision != 1.0
+    assert n_differs > 4  # the cases are not all trivially perfect

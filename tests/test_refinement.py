@@ -28,8 +28,9 @@ from lampflow.artifacts import ArrayTree  # noqa: E402
 from lampflow.camera import Camera  # noqa: E402
 from lampflow.catalogue import load_catalogue  # noqa: E402
 from lampflow.d2co import ImageGradient, score_pose  # noqa: E402
-from lampflow.stages.refinement import (DETECTION_COLUMNS, TemplateViews, body_z_min,  # noqa: E402
-                                       refine_detections)
+from lampflow.d2co import subsample  # noqa: E402
+from lampflow.stages.refinement import (DETECTION_COLUMNS, TemplateViews, behind_emitter,  # noqa: E402
+                                       body_z_min, refine_detections)
 from lampflow.stages.templates import (DEFAULT_PARAMS, model_templates,  # noqa: E402
                                        render_camera_for)
 from lampflow.templatedb import camera_dir_O, nearest_views, view_slice  # noqa: E402
@@ -254,3 +255,31 @@ def test_suspension_and_points_behind_the_emitter_are_not_used(catalogue, db):
         on_y = (np.abs(np.abs(P[:, 1]) - e[1]) < 0.002) & (np.abs(P[:, 0]) <= e[0] + 0.002)
         rim = (on_x | on_y) & (np.abs(P[:, 2]) < 1e-3)
         assert rim.sum() > 50
+
+
+def test_point_source_fast_paths_give_the_same_points(catalogue, db):
+    """The compiled behind-emitter test equals shapely's contains_xy, and the point source's
+    presampled answer (what refine_pose asks for) is exactly the subsample of the full one."""
+    from shapely import contains_xy
+    rng = np.random.default_rng(11)
+    n_hidden = 0
+    for m in MODELS:
+        tv = TemplateViews(db, m, body_z_min(catalogue, m), catalogue.models[m].emitter_corners)
+        for _, y, a, t, _ in CASES:
+            T = perturb(lamp_pose(y, a, t), rng, rot_deg=5.0, trans_m=0.2)
+            P, _ = tv.view(tv.view_of(T))
+            c = -T[:3, :3].T @ T[:3, 3]
+            above = P[:, 2] < 1e-3
+            s = c[2] / (c[2] - P[above, 2])
+            ref = np.zeros(len(P), bool)
+            ref[above] = contains_xy(tv.emitter, c[0] + s * (P[above, 0] - c[0]), c[1] + s * (P[above, 1] - c[1]))
+            got = behind_emitter(P, T, tv.emitter)
+            np.testing.assert_array_equal(got, ref)
+            n_hidden += got.sum()
+            v, P_all, D_all = tv(T)
+            v2, P_sub, D_sub = tv(T, max_points=300)
+            idx = subsample(len(P_all), 300)
+            assert v == v2 and len(P_sub) == 300
+            np.testing.assert_array_equal(P_sub, P_all[idx])
+            np.testing.assert_array_equal(D_sub, D_all[idx])
+    assert n_hidden > 1000
