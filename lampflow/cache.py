@@ -40,6 +40,7 @@ import pandas as pd
 from .artifacts import ArrayTree, to_jsonable
 
 META = "meta.json"
+DROPPED = "dropped.json"   # outputs of an entry deleted after use (drop_after_use)
 
 
 def canonical_json(obj: Any) -> str:
@@ -69,8 +70,38 @@ class Cache:
     def entry_dir(self, stage: str, key: str) -> Path:
         return self.root / "objects" / stage / key
 
-    def has(self, stage: str, key: str) -> bool:
+    def committed(self, stage: str, key: str) -> bool:
+        """The entry was computed and committed (some outputs may since have been dropped)."""
         return (self.entry_dir(stage, key) / META).is_file()
+
+    def has(self, stage: str, key: str) -> bool:
+        """The entry is committed with every output (none dropped after use)."""
+        return self.committed(stage, key) and not (self.entry_dir(stage, key) / DROPPED).exists()
+
+    def dropped_outputs(self, stage: str, key: str) -> set[str]:
+        p = self.entry_dir(stage, key) / DROPPED
+        return set(json.loads(p.read_text())) if p.exists() else set()
+
+    def drop_output(self, stage: str, key: str, name: str, fmt: str, n_outputs: int) -> None:
+        """Delete one output of a committed entry (``drop_after_use``) and record it in the
+        entry's ``dropped.json``; the whole entry goes once all ``n_outputs`` are dropped. An
+        entry with a dropped output no longer counts as :meth:`has` (a reader that needs it
+        again recomputes the entry)."""
+        d = self.entry_dir(stage, key)
+        dropped = self.dropped_outputs(stage, key) | {name}
+        if len(dropped) >= n_outputs:
+            self.remove(stage, key)
+            return
+        rec = d / DROPPED
+        tmp = rec.with_suffix(".tmp")
+        tmp.write_text(json.dumps(sorted(dropped)))
+        os.replace(tmp, rec)                       # recorded before the data goes
+        target = output_path(d, name, fmt)
+        if target.exists():
+            trash = self.root / "tmp" / f"trash-{key[:16]}-{name}-{secrets.token_hex(4)}"
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(target, trash)
+            shutil.rmtree(trash, ignore_errors=True) if trash.is_dir() else trash.unlink(missing_ok=True)
 
     def meta(self, stage: str, key: str) -> dict:
         return json.loads((self.entry_dir(stage, key) / META).read_text())

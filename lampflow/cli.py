@@ -167,7 +167,7 @@ def cmd_clean(args) -> int:
     cache = Cache(plan.ctx.cache_root)
     n = 0
     for t in plan.tasks.values():
-        if (args.stage is None or t.stage == args.stage) and cache.has(t.stage, t.key):
+        if (args.stage is None or t.stage == args.stage) and cache.committed(t.stage, t.key):
             cache.remove(t.stage, t.key)
             n += 1
     print(f"lampflow: removed {n} cache entries")

@@ -337,7 +337,7 @@ def frame_index(ctx: Context) -> pd.DataFrame:
     cache = Cache(ctx.cache_root)
     decode = {}
     for key in ctx.batch_keys.get(FRAMES, []):
-        if cache.has(FRAMES, key):
+        if cache.committed(FRAMES, key):
             d = read_output(cache.entry_dir(FRAMES, key), "frames", "parquet")
             decode.update(zip(d.frame_id.to_list(), d.reason.to_list()))
     reason = [r if r else decode.get(fid, "") for fid, r in zip(ft.frame_id, ft.pose_reason)]
@@ -426,6 +426,8 @@ def run_task(ctx: Context, task: Task) -> str:
     with cache.compute_lock(task.key):
         if cache.has(task.stage, task.key):
             return task.key
+        if cache.committed(task.stage, task.key):   # some outputs were dropped after use: redo it whole
+            cache.remove(task.stage, task.key)
         t0 = time.perf_counter()
         started = time.time()
         with cache.writer(task.stage, task.key) as d, _PeakRSS() as rss:
@@ -449,21 +451,31 @@ def run_task(ctx: Context, task: Task) -> str:
 
 
 def _drop_used_inputs(ctx: Context, task: Task, cache: Cache) -> None:
-    """Delete entries of ``drop_after_use`` stages that every reader has now committed."""
+    """Delete the outputs of ``drop_after_use`` entries that every reader of that output has
+    now committed (an output a volatile stage reads is kept: it reads at every publish)."""
     if not ctx.drop_after_use:
         return
     plan = _saved_plan(ctx.cache_root, ctx.run_id) if (Path(ctx.cache_root) / "plans" /
                                                        f"{ctx.run_id}.pickle").exists() else None
     if plan is None:
         return
+    pipeline = _pipeline(ctx.pipeline_path)
     for dep in task.deps:
         up = plan.tasks.get(dep)
-        if up is None or up.stage not in ctx.drop_after_use:
+        if up is None or up.stage not in ctx.drop_after_use or not cache.committed(up.stage, up.key):
             continue
-        readers = ctx.dependants.get(dep, [])
-        if all(cache.has(plan.tasks[r].stage, plan.tasks[r].key) for r in readers):
-            with cache.compute_lock(up.key):
-                cache.remove(up.stage, up.key)
+        outputs = pipeline.stages[up.stage].outputs
+        for out in outputs:
+            if any(r.kind == "stage" and r.name == up.stage and r.output == out
+                   for st in pipeline.stages.values() if st.volatile for r in st.inputs.values()):
+                continue
+            readers = [r for r in ctx.dependants.get(dep, [])
+                       if any(ref.kind == "stage" and ref.name == up.stage and ref.output == out
+                              for ref in pipeline.stages[plan.tasks[r].stage].inputs.values())]
+            if all(cache.committed(plan.tasks[r].stage, plan.tasks[r].key) for r in readers):
+                with cache.compute_lock(up.key):
+                    if cache.committed(up.stage, up.key) and out not in cache.dropped_outputs(up.stage, up.key):
+                        cache.drop_output(up.stage, up.key, out, outputs[out], len(outputs))
 
 
 def _compute_frames(ctx: Context, task: Task):
@@ -597,13 +609,23 @@ def pending_tasks(plan: Plan, force: set[str] = frozenset()) -> dict[str, Task]:
     readers are all committed is not recomputed by a rerun.
     """
     cache = Cache(plan.ctx.cache_root)
+    pipeline = _pipeline(plan.ctx.pipeline_path)
     missing = {tid for tid, t in plan.tasks.items() if t.stage in force or not cache.has(t.stage, t.key)}
     needed: set[str] = set()
     for tid in reversed(list(plan.tasks)):      # tasks are in dependency order; walk readers first
         if tid not in missing:
             continue
-        readers = plan.ctx.dependants.get(tid, [])
-        if plan.tasks[tid].stage in force or not readers or any(r in needed for r in readers):
+        t = plan.tasks[tid]
+        readers = [r for r in plan.ctx.dependants.get(tid, []) if r in needed]
+        dropped = cache.dropped_outputs(t.stage, t.key) if cache.committed(t.stage, t.key) else None
+        if dropped is not None and t.stage not in force:
+            # outputs dropped after use: needed only by a reader of a dropped output
+            readers = [r for r in readers if any(ref.kind == "stage" and ref.name == t.stage and ref.output in dropped
+                                                 for ref in pipeline.stages[plan.tasks[r].stage].inputs.values())]
+            if readers:
+                needed.add(tid)
+            continue
+        if t.stage in force or not plan.ctx.dependants.get(tid) or readers:
             needed.add(tid)
     return {tid: plan.tasks[tid] for tid in plan.tasks if tid in needed}
 
@@ -779,14 +801,14 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
         if st is None or not st.publish or st.per_frame or sname not in plan.tasks:
             continue
         t = plan.tasks[sname]
-        if not cache.has(sname, t.key):
+        if not cache.committed(sname, t.key):
             continue
         for o in st.publish:
             items.append((output_path(cache.entry_dir(sname, t.key), o, st.outputs[o]), st.outputs[o]))
     volatile = {}
     for sname, st in pipeline.stages.items():
         if st.volatile and st.publish and (set(pipeline.ancestors(sname)) <= set(plan.stages)):
-            if all(cache.has(t.stage, t.key) for u in pipeline.ancestors(sname) for t in plan.stage_tasks(u)):
+            if all(cache.committed(t.stage, t.key) for u in pipeline.ancestors(sname) for t in plan.stage_tasks(u)):
                 volatile[sname] = _compute_volatile(plan, st)
     if not items and not volatile:
         return []
@@ -834,18 +856,21 @@ def status(plan: Plan) -> dict:
         ts = plan.stage_tasks(s)
         done = [t for t in ts if cache.has(s, t.key)]
         size = 0
-        for t in done:
-            size += sum(p.stat().st_size for p in cache.entry_dir(s, t.key).rglob("*") if p.is_file())
-        # entries of drop_after_use stages removed once every reader committed: used, not pending
+        for t in ts:
+            if cache.committed(s, t.key):
+                size += sum(p.stat().st_size for p in cache.entry_dir(s, t.key).rglob("*") if p.is_file())
+        # entries of drop_after_use stages whose outputs were (partly) deleted once their
+        # readers committed: used, not pending
         dropped = [t for t in ts if s in plan.ctx.drop_after_use and not cache.has(s, t.key)
-                   and plan.ctx.dependants.get(t.id)
-                   and all(cache.has(plan.tasks[r].stage, plan.tasks[r].key) for r in plan.ctx.dependants[t.id])]
+                   and (cache.dropped_outputs(s, t.key) or (
+                       plan.ctx.dependants.get(t.id)
+                       and all(cache.committed(plan.tasks[r].stage, plan.tasks[r].key) for r in plan.ctx.dependants[t.id])))]
         out["stages"][s] = {"done": len(done), "dropped": len(dropped), "expected": len(ts), "bytes": size}
     if plan.ctx.frame_table is not None:
         idx = frame_index(plan.ctx)
         checked = set()
         for k in plan.ctx.batch_keys.get(FRAMES, []):
-            if cache.has(FRAMES, k):
+            if cache.committed(FRAMES, k):
                 checked.update(read_output(cache.entry_dir(FRAMES, k), "frames", "parquet").frame_id.to_list())
         skipped = idx[idx.status == "skipped"]
         out["frames"] = {"total": len(idx), "posed": plan.n_frames_posed,
@@ -867,7 +892,7 @@ def run_records(ctx: Context) -> dict[str, Any]:
     cache = Cache(ctx.cache_root)
     rows, frames = [], []
     for t in (plan.tasks.values() if plan else []):
-        if not cache.has(t.stage, t.key):
+        if not cache.committed(t.stage, t.key):
             continue
         d = cache.entry_dir(t.stage, t.key)
         m = cache.meta(t.stage, t.key)

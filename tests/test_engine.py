@@ -301,3 +301,29 @@ def test_per_frame_stage_gets_its_frame_pose_and_only_its_batch_poses_key_it(tmp
     again = entries(cache)
     redone = sorted(m["batch"] for k, m in again.items() if k[0] == "posed" and k not in first)
     assert redone == [2]
+
+
+def test_drop_after_use_drops_each_output_once_its_readers_committed(tmp_path):
+    """drop_after_use deletes an entry's output once every reader of *that output* has
+    committed: the big arrays go after the per-frame reader, the table a volatile stage
+    reads stays. A rerun computes nothing; a reader forced to rerun gets the entry back."""
+    s = make_tiny_survey(tmp_path / "o", n_frames=16, batch_size=8,
+                         extra="drop_after_use: [ballast]\nparams: {ballast: {mb: 1.0}}\n")
+    pipeline = TOY_PIPELINE.with_name("pipeline_memory.yaml")
+    cache = Cache(s.parent / "cache")
+    lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
+    ents = list(cache.entries("ballast"))
+    assert len(ents) == 2
+    for _, key, d in ents:
+        assert cache.dropped_outputs("ballast", key) == {"arrays"} and not cache.has("ballast", key)
+        assert not (d / "arrays.zarr").exists() and (d / "info.parquet").exists()
+    assert (s.parent / "reports" / "show.txt").read_text() == "16 frames, 16 sums\n"   # published from the kept table
+    st = json.loads(lampflow("status", s, "--json", pipeline=pipeline).stdout)["stages"]["ballast"]
+    assert st["done"] == 0 and st["dropped"] == st["expected"] == 2
+    first = run_ids(s.parent / "cache")
+    lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
+    assert run_ids(s.parent / "cache") == first                     # nothing recomputed
+    lampflow("run", s, "--scheduler", "sync", "--force", "reader", pipeline=pipeline)
+    again = run_ids(s.parent / "cache")
+    assert {st for st, _ in again if again[(st, _)] != first.get((st, _))} == {"ballast", "reader"}
+    assert all(cache.dropped_outputs("ballast", k) == {"arrays"} for _, k, _ in cache.entries("ballast"))
