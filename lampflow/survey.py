@@ -15,7 +15,7 @@ cache: cache/                               # default: <project>/cache
 reports: reports/                           # default: <project>/reports/<name>
 scheduler: {kind: processes, workers: 2}    # sync | threads | processes | local | {address: tcp://host:8786}
 batch_size: 32                              # frames per per-frame task
-drop_after_use: [tensors]                   # delete these stages' entries once everything reading them committed
+drop_after_use: [tensors]                   # delete each output of these stages once every stage reading it committed
 ```
 
 Source fields (catalogue, building, ground_truth, …) are those declared under
