@@ -63,6 +63,14 @@ stages:
       thin_max_width_px: 6.0    # px; saturated components this thin (minAreaRect) ...
       thin_min_aspect: 4.0      # ... and this elongated are kept whole by the opening (far grazing lamps); 0 width: off
       merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
+      louvre_merge: true        # also merge the cells of a louvre (model_4) whatever their gap (stages/candidates.py: louvre_groups)
+      louvre_gap_ratio: 2.0     # ... gap <= this x the cells' facing side
+      louvre_align_min: 0.75    # ... facing sides overlap by >= this x the longer one (parallel, equal, collinear)
+      louvre_max_depth_ratio: 1.5   # ... cell depth along the chain <= this x its facing side (lamps end to end are longer)
+      louvre_max_gap_depth: 4.0     # ... gap <= this x the thicker one's thickness (parallel lamps side by side: >= 6.5)
+      louvre_min_fill: 0.15     # ... the two fill >= this of their joint hull
+      recessed_emitters: true   # fit a recessed emitter's (model_4 reflector, depth from the mesh) lit outline, not its opening ...
+      recess_min_cells: 3       # ... on blobs merged from at least this many contours (louvre cells)
       min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
       border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis; -1: off
       border_side_ratio: 0.5    # ... if that side is at least this fraction of the polygon's longest side
@@ -83,7 +91,7 @@ stages:
       max_reproj_px: 3.0        # RMS corner reprojection error of the PnP pose ...
       max_reproj_rel: 0.02      # ... or this fraction of the polygon's longest side, whichever is larger
       pnp_method: planar_lm     # both planar-ambiguity poses, LM-refined (paper: iterative; see stages/candidates.py)
-    code: [stages/candidates.py, lampflow/polyfit.py, lampflow/catalogue.py, lampflow/transforms.py]
+    code: [stages/candidates.py, lampflow/polyfit.py, lampflow/catalogue.py, lampflow/transforms.py, lampflow/render.py]
 
   tensors:
     function: lampflow.stages.tensors:compute_tensors

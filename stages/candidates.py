@@ -60,6 +60,33 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    the sub-pixel corners and the world filters below, 4 → 6 px moved lab seed 202
    from 0.860 to 0.931 (a far lamp's band is a thin parallelogram whose acute ends
    the opening cut, shortening the polygon and failing its PnP).
+   Not in the paper (``louvre_merge``, default on): the cells of a louvred
+   luminaire (model_4: 15 transverse blades 2 mm thick, 40 mm deep, 77 mm pitch, in
+   front of the lit reflector) are merged into one blob whatever their gap
+   (:func:`louvre_groups`: neighbouring contours whose facing sides are parallel, of
+   equal length and aligned, whose gap is short against those sides and against the
+   thicker one's thickness, that fill enough of their joint hull and are not
+   elongated along the chain). Why: the gap between cells is a blade's shadow,
+   ``40 mm · tan`` of the viewing angle along the lamp, so it grows with the cell
+   size and cannot be a fixed distance. Measured on frames of the demo scene's
+   model_4 lamps rendered by lampflow.synth (set A: 40 views from 25–85° elevation,
+   1–2.4 m; set B: 40 from 14–45°, 1.2–3.7 m; lamp-frames ≥ 90 % visible, scripts in
+   the closing note of issue 5): nearest-neighbour gaps of 3–12 px (4 frames of A)
+   against ``merge_distance_px`` 6; in a rendered view of tests/test_candidates.py
+   (≈ 35°) cells 6–16 px deep with gaps of 8–10 px, up to 1.36 × the cell's facing
+   side (so ``louvre_gap_ratio`` 2). Blobs of ≥ ``min_blob_area_px`` per lamp-frame
+   8.38 → 1.19 (A, 16 lamp-frames) and 6.22 → 0.94 (B, 32; below ≈ 25° along the lamp
+   the blades hide the reflector, a louvre's cut-off, and the lamp gives none); one
+   blob in all: 0 → 9 of 16 (A), 0 → 10 of 32 (B); the others keep some cells or
+   specks apart, mostly < 20 px² (no hypothesis). A larger merge
+   distance was not used: it does not scale with the cells and merges far lamps of a
+   row; nor a closing along the blob's axis (its kernel would have to be as long as the
+   largest gap, ~12 px at 1.4 m, bridging two lamps a few px apart). The guards
+   against merging two lamps: parallel lamps side by side are separated by many times
+   their width (``louvre_max_gap_depth``), lamps end to end are long along the chain
+   (``louvre_max_depth_ratio``). An unsaturated contour joins a chain only through a
+   saturated chain member, so the saturated-core rule above still keeps a lit housing
+   side out of the lamp's blob.
 5. Algorithm 1 (:func:`lampflow.polyfit.fit_polygon`, combined inner/outer
    scores) with ``k`` = number of emitter corners of each catalogue model.
    Not in the paper (``subpixel_corners``, default on): the polygon's corners are
@@ -89,6 +116,29 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    Marquardt; ``pnp_method: iterative``); the default ``planar_lm`` refines *both*
    solutions of the planar ambiguity with the same LM and keeps the one that
    passes the filters (see :func:`solve_emitter_poses` for the measurement).
+   Not in the paper (``recessed_emitters``, default on): for a model whose lit
+   surface lies behind its opening (:func:`emitter_recess_m`, from the catalogue mesh:
+   model_4's reflector 40 mm up the cavity, 0 for the diffusers of models 1–3), the
+   merged blob is the lit outline seen through the opening, not the opening: along
+   each side it is the opening's edge when the camera is outside that side and the
+   reflector's edge when inside (:func:`recessed_outline_px`). Each PnP pose is
+   refined so that this outline fits the polygon (:func:`refine_recessed_pose`,
+   6-DOF LM), and the row's ``corners_px`` are the opening projected by that pose.
+   Only on blobs merged from ≥ ``recess_min_cells`` contours (a louvre chain; a
+   single contour is a flush emitter, or a louvre too far away to split, and is fitted
+   as the opening as before): on every model_4 hypothesis the fit made lab frames ~6×
+   slower (5 frames of lab seed 202, one process, load ≈ 7: 424 → 2599 ms/frame); with
+   the gate 99 / 98 / 96 ms/frame without louvre merge / merge only / both (load ≈ 4).
+   Measured on the rendered model_4 frames above (sets A / B): median corner error
+   of the kept model_4 hypotheses to the projected opening, fitting the cells' hull
+   as the opening → fitting the lit outline, 11.74 → 2.45 px (A; kept on 12 → 11 of
+   16 lamp-frames, within max(3 px, 3 % of the lamp's length) on 6 → 7) and
+   22.30 → 1.07 px (B; kept 12 → 9 of 32, within that bound 5 → 5). The hull is short
+   of the opening by the recess' parallax (5–9 px at 2 m in tests/test_candidates.py,
+   against ≈ 2 px for the refined pose). Not modelled: near the cut-off the blades
+   hide the far cells completely, the lit chain covers only part of the opening and
+   no pose fits (those frames mostly give no kept model_4 hypothesis; some keep a
+   shorter model, model_2 / model_3, see the closing note).
 7. Filters on distance, roll, tilt (and reprojection error, cheirality), each
    failing test recorded in ``reason``. The reprojection tolerance is
    ``max(max_reproj_px, max_reproj_rel × longest polygon side)``: a fixed 3 px
@@ -171,6 +221,8 @@ model_id   str     catalogue model id ("" for blob-only rows)
 k          int     number of polygon corners fitted (0 if none)
 corners_px str     JSON list of [u, v] (frame px): the fitted polygon, in the
                    order of the model's ``emitter_corners`` (the PnP correspondence);
+                   a recessed emitter's rows (model_4, step 6): its opening as the
+                   hypothesis' pose projects it;
                    blob-only rows: the polygon for the smallest catalogue k, or
                    the blob's hull when no polygon could be fitted
 blob_area_px float area of the blob's member contours (``cv2.contourArea`` summed), px²
@@ -206,6 +258,7 @@ import pandas as pd
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from shapely.geometry import MultiPoint
 
 from lampflow.polyfit import fit_polygon, refine_polygon_sides, signed_area
 from lampflow.transforms import POSE_COLUMNS, poses_from_table
@@ -226,6 +279,14 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "thin_max_width_px": 6.0,
     "thin_min_aspect": 4.0,
     "merge_distance_px": 6,
+    "louvre_merge": True,
+    "louvre_gap_ratio": 2.0,
+    "louvre_align_min": 0.75,
+    "louvre_max_depth_ratio": 1.5,
+    "louvre_max_gap_depth": 4.0,
+    "louvre_min_fill": 0.15,
+    "recessed_emitters": True,
+    "recess_min_cells": 3,
     "min_blob_area_px": 20.0,
     "border_margin_px": 1.5,
     "border_side_ratio": 0.5,
@@ -454,9 +515,110 @@ def refine_corners(poly: np.ndarray, smooth: np.ndarray, level: float, bbox, par
                                 max_spread_px=float(params["subpixel_max_spread_px"]))
 
 
+def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, align_min: float = 0.75,
+                  max_depth_ratio: float = 1.5, max_gap_depth: float = 4.0,
+                  min_fill: float = 0.15) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)`` of contours that are neighbouring cells of one louvre.
+
+    The cells of a louvred luminaire are pieces of one emitter cut by parallel blades:
+    seen from anywhere, two neighbouring cells lie side by side along the chain with
+    their facing sides of about the same length and aligned, separated by a blade's
+    shadow that is shorter than those sides and than a few cell depths. For each pair
+    of contours, with ``u`` the direction between their centroids
+    and ``n`` ⟂ ``u``, the extents of their hulls along ``n`` (``w``: the facing sides)
+    and along ``u`` (``t``: the cell depths) and the gap ``g`` between the hulls (shapely
+    distance) must satisfy
+
+    * the ``n``-intervals overlap by ≥ ``align_min`` × the longer one (parallel, equal width, collinear);
+    * ``g ≤ gap_ratio × min(w)`` (a blade's shadow is at most its pitch, 77 mm, against
+      the 160 mm emitter width; up to 1.4 × in perspective, measured);
+    * ``t ≤ max_depth_ratio × w`` for both (a cell is not elongated along the chain:
+      two lamps of a row, end to end, are);
+    * ``g ≤ max_gap_depth ×`` the thicker contour's thickness (short side of its
+      minimum-area rectangle): two parallel lamps side by side are separated by many
+      times their width (demo rows 1.2 m apart, lab 1.6 m, 0.16 m wide emitters: 6.5
+      and 9), a cell's gap reaches 4 × its depth only a few degrees before the louvre's
+      cut-off. Not the extent along ``u``: lamps seen obliquely are skewed against
+      ``u`` and that extent is not their width (lab benchmark, seed 101, 640×480:
+      three lamps merged into one blob, recall 0.963 → 0);
+    * the two contours fill ≥ ``min_fill`` of the convex hull of both (a cell pair
+      and the blade shadow between them are one opening: 0.18–0.84 in the rendered
+      views of tests/test_candidates.py; two lamps 1.2 / 1.6 m apart: 0.24 / 0.19,
+      so this only drops far-apart specks).
+
+    A chain starts from two saturated contours that pass; an unsaturated one (a thin or
+    dim cell at the chain's far end, below the saturated-core level) joins only through a
+    passing pair with a chain member. So a single-contour emitter and a lit housing side
+    beside it (which pass the tests as a pair: tests/test_candidates.py) stay apart, and
+    the side fails the alignment against any single cell of a chain (its facing extent is
+    the lamp's length, a cell's the lamp's width).
+
+    Hand-written (a few dozen contours per frame): OpenCV has no grouping of this kind.
+    """
+    idx = [i for i in range(len(contours)) if len(contours[i]) >= 3]
+    if len(idx) < 2 or not any(peak[i] for i in idx):
+        return []
+    hulls = [cv2.convexHull(contours[i]).reshape(-1, 2).astype(float) for i in idx]
+    lo = np.array([h.min(0) for h in hulls])
+    hi = np.array([h.max(0) for h in hulls])
+    size = (hi - lo).max(1) + 1.0
+    cen = []
+    for h in hulls:
+        mo = cv2.moments(h.astype(np.float32).reshape(-1, 1, 2))    # (n, 2) would be read as an image
+        cen.append([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]] if mo["m00"] > 0 else h.mean(0))
+    cen = np.asarray(cen)
+    areas = np.array([cv2.contourArea(contours[i]) for i in idx])
+    # a contour's own thickness: the short side of its minimum-area rectangle (+1 px for
+    # the pixel squares), not its extent along u, which grows with the skew
+    thin = np.array([min(cv2.minAreaRect(h.astype(np.float32).reshape(-1, 1, 2))[1]) + 1.0 for h in hulls])
+    polys = [MultiPoint(h).convex_hull for h in hulls]     # a point or segment when degenerate
+    # bounding boxes closer than the largest gap allowed (gap_ratio × the larger box side)
+    bgap = np.maximum(np.maximum(lo[None] - hi[:, None], lo[:, None] - hi[None]), 0).max(-1)
+    near = bgap <= gap_ratio * 1.5 * np.minimum(size[:, None], size[None]) + 1.0     # w ≤ √2 · box side
+    pairs = []
+    for a, b in zip(*np.nonzero(np.triu(near, 1))):
+        u = cen[b] - cen[a]
+        L = np.hypot(*u)
+        if L <= 0:
+            continue
+        u /= L
+        n = np.array([-u[1], u[0]])
+        pa, pb = hulls[a] - cen[a], hulls[b] - cen[a]
+        ua, ub, na, nb = pa @ u, pb @ u, pa @ n, pb @ n
+        # hull vertices are pixel centres: +1 px for the extent of the pixel squares
+        w_a, w_b = np.ptp(na) + 1.0, np.ptp(nb) + 1.0
+        t_a, t_b = np.ptp(ua) + 1.0, np.ptp(ub) + 1.0
+        overlap = min(na.max(), nb.max()) - max(na.min(), nb.min()) + 1.0
+        if not (overlap >= align_min * max(w_a, w_b)
+                and t_a <= max_depth_ratio * w_a and t_b <= max_depth_ratio * w_b):
+            continue
+        # gap: distance between the hulls (pixel centres, so −1 px); not along u, since in
+        # perspective the cells are skewed to the line between their centres
+        g = max(polys[a].distance(polys[b]) - 1.0, 0.0)
+        if g > gap_ratio * min(w_a, w_b):
+            continue
+        # the two cells and the blade shadow between them are one opening: they fill
+        # ≥ min_fill of their joint hull (invariant to the skew of the cells against u)
+        fill = (areas[a] + areas[b]) / max(MultiPoint(np.vstack([hulls[a], hulls[b]])).convex_hull.area, 1.0)
+        if fill >= min_fill and g <= max_gap_depth * max(thin[a], thin[b]):
+            pairs.append((idx[a], idx[b]))
+    # a chain starts from saturated cells paired with each other; unsaturated contours
+    # join only through a pair with a chain member (breadth first)
+    chain = {i for p in pairs if peak[p[0]] and peak[p[1]] for i in p}
+    grown = True
+    while grown:
+        grown = False
+        for a, b in pairs:
+            if (a in chain) != (b in chain):
+                chain |= {a, b}
+                grown = True
+    return [p for p in pairs if p[0] in chain and p[1] in chain]
+
+
 def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: float = 6,
                peak_mask: np.ndarray | None = None, thin_max_width_px: float = 0.0,
-               thin_min_aspect: float = 4.0, thin_min_area_px: float = 20.0) -> list[dict[str, Any]]:
+               thin_min_aspect: float = 4.0, thin_min_area_px: float = 20.0,
+               louvre: dict[str, float] | None = None) -> list[dict[str, Any]]:
     """Opening, contours and merging of adjacent contours (paper §3.2.1).
 
     Contours whose pixels are within ``merge_distance_px`` of each other are
@@ -474,6 +636,10 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
     ``thin_max_width_px`` > 0: components of the un-opened mask that are thin,
     elongated and saturated (:func:`thin_saturated_components`) are restored whole
     after the opening (far lamps at grazing elevation).
+
+    ``louvre`` (optional): keyword arguments of :func:`louvre_groups`; saturated
+    contours that it pairs as neighbouring cells of a louvre join one group too,
+    whatever their gap.
 
     Returns a list (ordered by bbox top, then left) of dicts: ``points`` (n, 2)
     float64 px, the corners of the member contours' boundary pixels (pixel
@@ -520,6 +686,21 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
                 group[i] = (flag, int(labels[c[0, 0, 1], c[0, 0, 0]]))
     else:
         group = [(pk, i) for i, pk in enumerate(peak)]
+    if louvre is not None:
+        pairs = louvre_groups(contours, peak, **louvre)
+        if pairs:
+            # union of the distance groups and the louvre pairs (scipy's connected components)
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+            keys = {g: k for k, g in enumerate(sorted(set(group)))}
+            gi = np.array([keys[g] for g in group])
+            a, b = np.array(pairs).T
+            adj = coo_matrix((np.ones(len(a)), (gi[a], gi[b])), shape=(len(keys), len(keys)))
+            _, comp = connected_components(adj, directed=False)
+            comp_peak = np.zeros(comp.max() + 1, bool)
+            for g in group:
+                comp_peak[comp[keys[g]]] |= g[0]
+            group = [(bool(comp_peak[comp[keys[g]]]), int(comp[keys[g]])) for g in group]
     blobs = []
     for g in sorted(set(group)):
         members = [c for c, gi in zip(contours, group) if gi == g]
@@ -528,7 +709,7 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
         # The outline of the blob's pixel *squares*, not of their centres, which lie
         # half a pixel inside the thresholded region (a 0.5 px inward bias per edge).
         pts = (centres[:, None, :] + PIXEL_CORNERS[None]).reshape(-1, 2)
-        blobs.append({"points": pts,
+        blobs.append({"points": pts, "n_contours": len(members),
                       "area": float(sum(cv2.contourArea(c) for c in members)),
                       "bbox": (int(x), int(y), int(x + w), int(y + h)),
                       "peak": bool(g[0])})
@@ -818,6 +999,134 @@ def world_tilt_deg(T_C_O: np.ndarray, R_W_C: np.ndarray | None) -> float:
     return math.degrees(math.acos(float(np.clip(-n_W[2], -1.0, 1.0))))
 
 
+# --------------------------------------------------------------------------- recessed emitters
+_RECESS_CACHE: dict[tuple, float] = {}
+
+
+def _recess_cached(model) -> float:
+    m = getattr(model, "mesh", None)
+    key = (model.id, np.asarray(model.emitter_corners, float).tobytes(),
+           None if m is None else (len(m.faces), float(np.asarray(m.vertices).sum())))
+    if key not in _RECESS_CACHE:
+        _RECESS_CACHE[key] = emitter_recess_m(model)
+    return _RECESS_CACHE[key]
+
+
+def emitter_recess_m(model, grid_px: int = 160) -> float:
+    """Depth (m) of a model's lit surface behind its emitter opening, from the catalogue mesh.
+
+    The surface seen from straight below through the emitter polygon (inset by 5 %):
+    a nearly orthographic depth render of the mesh (:func:`lampflow.render.zbuffer`,
+    camera 20 m below, looking up +z_O → −z_O), median depth inside the polygon. 0 for a
+    diffuser on the opening (models 1–3); the reflector behind model_4's louvres
+    (40 mm: its blades are 2 mm thin from below and cover few pixels).
+    """
+    from lampflow.camera import Camera
+    from lampflow.render import zbuffer
+    em = np.asarray(model.emitter_corners, float)
+    mesh = getattr(model, "mesh", None)
+    if mesh is None or len(em) < 3:
+        return 0.0
+    c = em.mean(0)
+    half = float(np.abs(em[:, :2] - c[:2]).max())
+    dist = 20.0
+    f = 0.5 * grid_px * dist / max(half, 1e-3)
+    cam = Camera(K=np.array([[f, 0, grid_px / 2], [0, f, grid_px / 2], [0, 0, 1.0]]), width=grid_px, height=grid_px)
+    # camera frame C: at c + dist·z_O (below the lamp), optical axis −z_O (up), x_C = x_O, y_C = −y_O
+    R_C_O = np.diag([1.0, -1.0, -1.0])
+    T_C_O = np.eye(4)
+    T_C_O[:3, :3] = R_C_O
+    T_C_O[:3, 3] = -R_C_O @ (c + [0.0, 0.0, dist])
+    depth, _ = zbuffer(np.asarray(mesh.vertices), np.asarray(mesh.faces), cam, T_C_O, znear=1.0, zfar=2 * dist)
+    poly = c[:2] + 0.95 * (em[:, :2] - c[:2])
+    uv = cam.project_undistorted(np.c_[poly, np.zeros(len(poly))] @ R_C_O.T + T_C_O[:3, 3])
+    inside = np.zeros(depth.shape, np.uint8)
+    cv2.fillPoly(inside, [np.round(uv).astype(np.int32)], 1)
+    d = depth[(inside > 0) & (depth > 0)]
+    if not len(d):
+        return 0.0
+    return max(float(np.median(d)) - dist, 0.0)
+
+
+def _pixels_undistorted(corners_px: np.ndarray, camera) -> np.ndarray:
+    pts = np.ascontiguousarray(corners_px, np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, camera.K, camera.dist, P=camera.K).reshape(-1, 2)
+
+
+def recessed_outline_px(T_C_O: np.ndarray, corners_O: np.ndarray, recess_m: float, camera,
+                        undistorted: bool = False) -> np.ndarray | None:
+    """Image corners (k, 2) of the lit part of an emitter recessed ``recess_m`` behind its opening.
+
+    Seen through the opening (a convex polygon at z_O = 0, cavity walls perpendicular to
+    it), the lit surface at z_O = −``recess_m`` is bounded along each side by the
+    opening's edge when the camera is outside that side's line (the near wall hides the
+    surface behind it) and by the recessed surface's own edge when it is inside (the far
+    wall's face is seen between them); both lines coincide on the side's plane, so the
+    outline is continuous in the pose. Corner j is where the image lines of sides j−1 and
+    j meet. None when a side point is behind the camera.
+    """
+    P = np.asarray(corners_O, float)
+    k = len(P)
+    R, t = T_C_O[:3, :3], T_C_O[:3, 3]
+    c_O = -R.T @ t
+    # explicit arithmetic instead of np.cross / np.roll: called ~100 times per LM fit
+    ax, ay = P[:, 0], P[:, 1]
+    nxt = np.r_[1:k, 0]
+    bx, by = ax[nxt], ay[nxt]
+    mx, my = by - ay, ax - bx                          # normal of each side, turned outwards
+    sgn = np.where(mx * (ax - ax.mean()) + my * (ay - ay.mean()) < 0, -1.0, 1.0)
+    mx, my = mx * sgn, my * sgn
+    z = np.where((c_O[0] - ax) * mx + (c_O[1] - ay) * my < 0, -recess_m, 0.0)
+    X = np.stack([np.r_[ax, bx], np.r_[ay, by], np.r_[z, z]], axis=1) @ R.T + t
+    if np.any(X[:, 2] <= 1e-6):
+        return None
+    u, v = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+    u1, v1, u2, v2 = u[:k], v[:k], u[k:], v[k:]
+    la, lb, lc = v1 - v2, u2 - u1, u1 * v2 - u2 * v1   # line through the side's two points
+    pa, pb, pc = la[np.r_[k - 1, 0:k - 1]], lb[np.r_[k - 1, 0:k - 1]], lc[np.r_[k - 1, 0:k - 1]]
+    q = np.stack([pb * lc - pc * lb, pc * la - pa * lc, pa * lb - pb * la], axis=1)   # corner j: sides j−1, j
+    if np.any(np.abs(q[:, 2]) < 1e-12):
+        return None
+    xy = q[:, :2] / q[:, 2:3]
+    if undistorted:
+        return xy @ camera.K[:2, :2].T + camera.K[:2, 2]
+    uv, _ = cv2.projectPoints(np.c_[xy, np.ones(k)].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), camera.K, camera.dist)
+    return uv.reshape(-1, 2)
+
+
+def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, recess_m: float,
+                         camera) -> tuple[np.ndarray, float] | None:
+    """Pose of a recessed emitter whose *lit outline* (:func:`recessed_outline_px`) fits ``corners_px``.
+
+    Levenberg–Marquardt (scipy) of the 6 pose parameters from ``T0`` (a PnP pose of the
+    outline taken as the opening), on the corner residuals in undistorted pixels.
+    Returns ``(T_C_O, RMS px)`` or None when the outline cannot be formed.
+    """
+    obs = _pixels_undistorted(corners_px, camera)
+    r0 = cv2.Rodrigues(np.ascontiguousarray(T0[:3, :3]))[0].ravel()
+    x0 = np.r_[r0, T0[:3, 3]]
+
+    def pose(x):
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(x[:3])[0]
+        T[:3, 3] = x[3:]
+        return T
+
+    def res(x):
+        q = recessed_outline_px(pose(x), corners_O, recess_m, camera, undistorted=True)
+        return np.full(obs.size, 1e3) if q is None else (q - obs).ravel()
+
+    if recessed_outline_px(T0, corners_O, recess_m, camera) is None:
+        return None
+    sol = least_squares(res, x0, method="lm", x_scale=np.r_[[0.05] * 3, [0.05 * max(abs(T0[2, 3]), 0.1)] * 3],
+                        max_nfev=20)       # ≈ 60 outline evaluations with the 2-point Jacobian
+    T = pose(sol.x)
+    q = recessed_outline_px(T, corners_O, recess_m, camera)
+    if q is None or not T[2, 3] > 0:
+        return None
+    return T, float(np.sqrt(np.mean(np.sum((q - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
+
+
 # --------------------------------------------------------------------------- stage
 def _corners_json(p: np.ndarray) -> str:
     return json.dumps([[round(float(u), 3), round(float(v), 3)] for u, v in np.asarray(p).reshape(-1, 2)])
@@ -848,15 +1157,20 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     mask, peak, t_lower, t_upper, _ = bright_mask(frame, int(p["box_kernel"]), int(p["hist_smooth"]),
                                                   float(p["b_upper"]), float(p["b_lower"]),
                                                   int(p["peak_min_level"]))
+    louvre = None if not p["louvre_merge"] else {
+        "gap_ratio": float(p["louvre_gap_ratio"]), "align_min": float(p["louvre_align_min"]),
+        "max_depth_ratio": float(p["louvre_max_depth_ratio"]),
+        "max_gap_depth": float(p["louvre_max_gap_depth"]), "min_fill": float(p["louvre_min_fill"])}
     blobs = find_blobs(mask, int(p["opening_kernel"]), float(p["merge_distance_px"]),
                        peak if p["require_peak"] else None, float(p["thin_max_width_px"]),
-                       float(p["thin_min_aspect"]), float(p["min_blob_area_px"]))
+                       float(p["thin_min_aspect"]), float(p["min_blob_area_px"]), louvre)
     H, W = np.shape(frame)[:2]
     smooth = box_smooth(frame, int(p["box_kernel"])) if p["subpixel_corners"] else None
     R_W_C = camera_rotation_in_world(frame_poses, extrinsic)
 
     models = list(catalogue.models.values())
     model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
+    recess = {m.id: _recess_cached(m) if p["recessed_emitters"] else 0.0 for m in models}
     model_shifts = {m.id: correspondence_shifts(m, model_k[m.id]) for m in models}
     ks = sorted({k for k in model_k.values() if k >= 4})
     rows: list[dict[str, Any]] = []
@@ -901,14 +1215,23 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
             if k not in polys or len(polys[k]) != k:
                 continue
             corners_O = np.asarray(model.emitter_corners, float)
+            # the lit-outline fit only on blobs that are louvre chains (several cells): a
+            # single-contour blob is a flush emitter or a recessed one seen too far away
+            # to split, fitted as the opening (it costs ~8 ms per pose, ×4 per blob)
+            rec = recess[model.id] if blob.get("n_contours", 1) >= int(p["recess_min_cells"]) else 0.0
             for s in model_shifts[model.id]:
                 img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
-                cache_key = (corners_O.tobytes(), s)
+                cache_key = (corners_O.tobytes(), rec, s)
                 if cache_key not in solved:
                     # Of the pose solutions of this correspondence keep the one that
                     # passes the filters, else the one closest to the image.
                     best = None
                     sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
+                    if rec > 0:     # the polygon is the lit outline behind the opening: fit that
+                        # (not from a pose whose opening is far off: a wrong correspondence or shape)
+                        tol = 10.0 * float(p_blob["max_reproj_px"])
+                        sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
+                                if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
                     gravity = R_W_C is not None and p["gravity_pnp"]
                     while sols:
                         for T, reproj in sols:
@@ -930,14 +1253,18 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                             gravity = False
                             g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
                                                               4.0 * float(p_blob["max_reproj_px"]))
+                            if g is not None and rec > 0:
+                                g = refine_recessed_pose(g[0], corners_O, img, rec, camera) or g
                             sols = [g] if g is not None else []
                     solved[cache_key] = best
                 best = solved[cache_key]
                 if best is None:
                     continue
                 _, T, reproj, dist, roll, tilt, wtilt, reasons = best
+                # a recessed emitter's row gives its opening as the pose projects it, not the lit outline
+                corners = camera.project(T, corners_O) if rec > 0 else img
                 rows.append({**base, "hyp_id": hyp_id, "model_id": model.id, "k": k,
-                             "corners_px": _corners_json(img), "_T": T,
+                             "corners_px": _corners_json(corners), "_T": T,
                              "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt, "world_tilt_deg": wtilt,
                              "reproj_px": reproj, "kept": not reasons, "reason": ";".join(reasons)})
                 hyp_id += 1

@@ -511,3 +511,110 @@ def test_gravity_constrained_pnp_on_a_grazing_lamp(catalogue):
     assert solve_horizontal_emitter_pose(model.emitter_corners, uv, CAM,
                                          (T_W_C @ make_pose(Rotation.from_euler("x", -60, degrees=True).as_matrix(),
                                                             [0, 0, 0]))[:3, :3]) is None
+
+
+# ------------------------------------------------------------------ louvred luminaire (model_4)
+from lampflow import render as lf_render                                   # noqa: E402
+from lampflow.stages.candidates import emitter_recess_m, louvre_groups    # noqa: E402
+from test_tensors import CAMERA as CAM800, lamp_pose as lamp_pose_C        # noqa: E402
+
+REFLECTOR_Z = -0.04     # catalogue/meshes/model_4.obj: the reflector 40 mm up the louvred cavity
+
+
+def render_recessed(lamps, camera=CAM800, seed=0):
+    """Greyscale frame of ``[(LampModel, T_C_O), …]`` as the synth draws them: the lit
+    surface is the emitter polygon on its emissive plane (z_O = 0 for a diffuser, the
+    reflector at ``REFLECTOR_Z`` for model_4), so the louvre blades and cavity walls in
+    front of it are grey housing (numpy z-buffer, flat shading, slight blur and noise)."""
+    verts, faces, shade, base = [], [], [], 0
+    light = np.array([0.3, -0.5, -0.8]) / np.linalg.norm([0.3, -0.5, -0.8])
+    for model, T_C_O in lamps:
+        m = model.mesh
+        z_e = REFLECTOR_Z if model.id == "model_4" else 0.0
+        verts.append(m.vertices @ T_C_O[:3, :3].T + T_C_O[:3, 3])
+        faces.append(m.faces + base)
+        base += len(m.vertices)
+        s = 40 + 90 * np.abs((m.face_normals @ T_C_O[:3, :3].T) @ light)    # housing darker than the ceiling's bright end
+        c, ec = m.triangles_center, np.abs(np.asarray(model.emitter_corners))
+        emit = ((np.abs(c[:, 2] - z_e) < 0.003) & (m.face_normals[:, 2] > 0.5)
+                & (np.abs(c[:, 0]) <= ec[:, 0].max() + 1e-6) & (np.abs(c[:, 1]) <= ec[:, 1].max() + 1e-6))
+        s[emit] = 252
+        shade.append(s)
+    depth, fidx = lf_render.zbuffer(np.vstack(verts), np.vstack(faces), camera, np.eye(4))
+    shade = np.concatenate(shade)
+    img = np.full(depth.shape, 120.0)
+    img[fidx >= 0] = shade[fidx[fidx >= 0]]
+    img = cv2.GaussianBlur(img, (0, 0), 0.8) + np.random.default_rng(seed).normal(0, 2.0, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_emitter_recess_from_the_catalogue_mesh(catalogue):
+    assert emitter_recess_m(catalogue["model_4"]) == pytest.approx(-REFLECTOR_Z, abs=0.002)
+    for mid in ("model_1", "model_2", "model_3"):          # diffusers on the opening
+        assert emitter_recess_m(catalogue[mid]) < 0.002
+
+
+# upright camera below-and-aside of a model_4 at 2.5 m (lamp x = world x): 1.8–2.3 m away,
+# 44–51° elevation, looking partly along the lamp, so the blades cut the reflector into cells
+LOUVRE_VIEWS = [[1.2, -1.0, 0.8], [-0.9, 1.4, 0.9], [-1.0, -0.5, 1.1], [0.9, 0.9, 1.2], [0.6, -1.2, 1.0]]
+
+
+@pytest.mark.parametrize("cam_W", LOUVRE_VIEWS)
+def test_louvred_model_4_gives_one_blob_with_its_opening(catalogue, cam_W):
+    model = catalogue["model_4"]
+    T_true = lamp_pose_C(cam_W)
+    img = render_recessed([(model, T_true)])
+    gt = CAM800.project(T_true, model.emitter_corners)
+    old = detect_candidates(img, CAM800, catalogue, {"louvre_merge": False, "recessed_emitters": False})["candidates"]
+    df = detect_candidates(img, CAM800, catalogue, {})["candidates"]
+    big = lambda d: d[d.blob_area_px >= DEFAULT_PARAMS["min_blob_area_px"]].blob_id.nunique()   # noqa: E731
+    assert big(old) >= 6                               # the cells, each its own blob (issue 5)
+    assert big(df) == 1
+    own = df[df.kept & (df.model_id == "model_4")]
+    assert len(own)
+    err = [corner_error_px(np.array(json.loads(c)), gt) for c in own.corners_px]
+    # the row's corners are the opening projected by the pose fitted to the lit outline
+    assert min(err) < 3.0
+    T = pose_from_row(own.iloc[int(np.argmin(err))])
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.05 * np.linalg.norm(T_true[:3, 3])
+    # the hull of the cells alone is short of the opening by the parallax of the 40 mm recess
+    hull = df[df.model_id == "model_1"]
+    assert min(corner_error_px(np.array(json.loads(c)), gt) for c in hull.corners_px) > 2 * min(err)
+
+
+def test_two_lamps_close_together_stay_two_blobs(catalogue):
+    cam_W = [-1.6, 0.6, 1.0]        # between the rows, looking along the lamps: the cells show
+    look = [0.2, 0.6, 2.5]
+    m4, m1 = catalogue["model_4"], catalogue["model_1"]
+    scenes = {
+        # two louvred lamps side by side, 1.2 m apart (demo rows; lab rows: 1.6 m)
+        "side_by_side": [(m4, lamp_pose_C(cam_W, lamp_W=[0.0, 0.0, 2.5], look_at=look)),
+                         (m4, lamp_pose_C(cam_W, lamp_W=[0.0, 1.2, 2.5], look_at=look))],
+        # two diffuser lamps end to end, 0.3 m between their ends
+        "end_to_end": [(m1, lamp_pose_C(cam_W, lamp_W=[0.0, 0.0, 2.5], look_at=look)),
+                       (m1, lamp_pose_C(cam_W, lamp_W=[1.61, 0.0, 2.5], look_at=look))],
+    }
+    for name, lamps in scenes.items():
+        img = render_recessed(lamps)
+        df = detect_candidates(img, CAM800, catalogue, {})["candidates"]
+        big = df[df.blob_area_px >= DEFAULT_PARAMS["min_blob_area_px"]]
+        assert big.blob_id.nunique() == 2, name
+        for model, T in lamps:
+            gt = CAM800.project(T, model.emitter_corners)
+            own = df[df.kept & (df.model_id == model.id)]
+            assert min(corner_error_px(np.array(json.loads(c)), gt) for c in own.corners_px) < 3.0, name
+
+
+def test_louvre_groups_pairs_cells_not_lamps():
+    def rect(x0, y0, x1, y1):
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.int32).reshape(-1, 1, 2)
+    cells = [rect(40 + 14 * i, 50, 48 + 14 * i, 80) for i in range(6)]     # 9×31 px cells, 5 px blades
+    pairs = louvre_groups(cells, [True] * 6)
+    assert {(i, i + 1) for i in range(5)} <= set(pairs)
+    assert louvre_groups(cells, [False] * 6) == []                         # no saturated core: not a cell
+    bars = [rect(40, 50, 240, 60), rect(40, 110, 240, 120)]                # parallel lamps, gap 5× width
+    assert louvre_groups(bars, [True, True]) == []
+    row = [rect(40, 50, 140, 60), rect(150, 50, 250, 60)]                  # end to end, 9 px apart
+    assert louvre_groups(row, [True, True]) == []
+    uneven = [rect(40, 50, 48, 80), rect(54, 60, 62, 70)]                  # not aligned / not equal width
+    assert louvre_groups(uneven, [True, True]) == []
