@@ -20,7 +20,7 @@ extrinsic_T_D_C:
 - -0.498339022
 - 0.518756173
 exposure_s: 0.016666666666666666
-triangles: 4716
+triangles: 4832
 lamps:
   L001:
     state: healthy
@@ -56,28 +56,28 @@ lamps:
     scale:
     - 0.99618
     - 1.01313
-    - 0.94944
+    - 0.96314
   L006:
     state: healthy
     intensity: 0.9623
     scale:
     - 0.99986
     - 1.01293
-    - 1.01151
+    - 1.00839
   L007:
     state: healthy
     intensity: 0.9179
     scale:
     - 1.00134
     - 1.01304
-    - 0.98831
+    - 0.98791
   L008:
     state: healthy
     intensity: 0.9823
     scale:
     - 0.99974
     - 1.00127
-    - 1.0327
+    - 1.03382
 auto_exposure_gain:
-  min: 0.7723
-  max: 0.8755
+  min: 0.7727
+  max: 0.8943
