@@ -3,7 +3,7 @@
 Usage::
 
     python benchmarks/tensors.py [--frames 12] [--scene office] [--repeat 3] [--roi-margin PX] [--json]
-                                 [--out result.json] [--penalties 0.314,0.5,1.0]
+                                 [--out result.json] [--penalties 0.314,0.5,1.0] [--candidates-params JSON]
     python benchmarks/tensors.py --demo-selection /tmp/democache [--backward-weights 0,0.5]
 
 Renders (once, into ``--workdir``) a synthetic survey at 800×600 with
@@ -43,6 +43,12 @@ The printed tables are per frame (the paper's rows A–F) plus the median row;
 
 Memory (Table 4): MiB of one float32 tensor (DT3_V), as the paper's 109.86 MB
 whole-image figure = 60·800·600·4 B; ROI figure = Σ over the frame's ROIs.
+
+``--candidates-params``: parameters of the candidates stage for the run (JSON). The ROI
+share of the frame, hence ROI/whole, follows how many hypotheses the candidates stage
+keeps (≈ 10 % of the office frames with its defaults of 2026-12-15, ≈ 19–21 % with
+``{"max_reproj_px": 1e9, "max_reproj_rel": 1e9, "roll_max_deg": 1e9}``, the share of its
+earlier versions): a stress run for the ROI path at larger ROIs.
 
 ``--penalties``: selection accuracy (chosen model = ground-truth model, over blobs
 matched to a ground-truth lamp whose model got a kept hypothesis) for each
@@ -214,6 +220,10 @@ def main(argv=None) -> int:
     ap.add_argument("--view-step-deg", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement and frame; the minimum is kept")
     ap.add_argument("--roi-margin", type=int, default=None, help="override tensors.roi_margin_px (px)")
+    ap.add_argument("--candidates-params", default="", metavar="JSON",
+                    help="parameters of the candidates stage (JSON object), e.g. relaxed filters for a "
+                         "stress run with larger ROIs: '{\"max_reproj_px\": 1e9, \"max_reproj_rel\": 1e9, "
+                         "\"roll_max_deg\": 1e9}' (ROIs ≈ 19 %% of the office frames instead of ≈ 10 %%)")
     ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(), "lampflow_bench_tensors"))
     ap.add_argument("--penalties", default="")
     ap.add_argument("--json", action="store_true")
@@ -242,6 +252,7 @@ def main(argv=None) -> int:
     catalogue, _ = load_catalogue(ROOT / "catalogue" / "lamps.yaml")
     templates = build_templates(catalogue, {"view_step_deg": a.view_step_deg, "render_size_px": 512})["db"]
     p = dict(DEFAULT_PARAMS)
+    cand_params = json.loads(a.candidates_params) if a.candidates_params else {}
     if a.roi_margin is not None:
         p["roi_margin_px"] = int(a.roi_margin)
     openfdcm_error = None
@@ -260,7 +271,7 @@ def main(argv=None) -> int:
     rows = []  # one dict per frame with ROIs
     cands = {}
     for fi, img in enumerate(frames):
-        cand = detect_candidates(img, camera, catalogue, {})["candidates"]
+        cand = detect_candidates(img, camera, catalogue, cand_params)["candidates"]
         t = time.perf_counter()
         rois, _ = plan_rois(camera, cand, templates, p)
         plan_ms = 1e3 * (time.perf_counter() - t)
@@ -321,7 +332,7 @@ def main(argv=None) -> int:
     multi = [x for x in rows if x["n_rois"] > 1]
     res = {
         "frames": n, "scene": a.scene, "size": "800x600", "n_bins": p["n_bins"], "repeat": R,
-        "roi_margin_px": p["roi_margin_px"],
+        "roi_margin_px": p["roi_margin_px"], "candidates_params": cand_params,
         "load_average_1min_at_end": os.getloadavg()[0],
         "timing_note": ("*_ms figures are CPU time of the computing thread (time.thread_time; "
                         "process_time for openfdcm, whose work runs in its pool thread) = wall time on an "
@@ -355,6 +366,8 @@ def main(argv=None) -> int:
         "selection_fdcm_only_ms_per_candidate_median": med(col("sel_fdcm_ms_per_blob")),
         "whole_steps_ms_median": {s_: med([x["whole"][s_] for x in rows]) for s_ in STEPS},
         "roi_steps_ms_median": {s_: med([x["roi"][s_] for x in rows]) for s_ in STEPS},
+        "roi_over_whole_steps_mean": {s_: mean([x["roi"][s_] / x["whole"][s_] for x in rows if x["whole"][s_] > 0])
+                                      for s_ in STEPS if s_ != "total"},
         "openfdcm_note": ("openfdcm 0.10.0 build_cpu_featuremap(depth=60, dt3Coeff=5, padding=1, L2), "
                           "1 thread; its map is square (max image side + 1)² = 801×801 vs our 800×600"),
         "per_frame": rows,
@@ -414,6 +427,8 @@ def main(argv=None) -> int:
           f"on the {len(multi)} multi-ROI frames {res['par_over_serial_multi_roi_mean']:.3f}); "
           f"{res['rois_per_frame_median']:.0f} ROIs/frame covering {100 * res['roi_area_fraction_mean']:.1f} % "
           f"of the frame; ROI planning {res['roi_plan_ms_median']:.1f} ms/frame (not in TOTAL)")
+    print("ROI/whole per sub-step (mean over frames): " + ", ".join(
+        f"{k} {v:.3f}" for k, v in res["roi_over_whole_steps_mean"].items()))
     print("Table 4 layout (MiB, one float32 tensor DT3_V)")
     print(f"{'Whole':>9s}" + "".join(f"{x['frame']:>8d}" for x in rows))
     print(f"{res['whole_mb']:9.2f}" + "".join(f"{x['roi_mb']:8.2f}" for x in rows))

@@ -63,10 +63,17 @@ edges, so the truncated result is exact and empty bins cost nothing. The orienta
 recursion, directional integral images and smoothing have no library equivalent and
 are written as numba loops (pure numpy needed ~1 s for the shear+cumsum alone at
 800×600×60); they release the GIL so ROIs run in parallel threads.
+Fixed costs per call matter for ROIs (a frame has ~6 of ~100×100 px): LSD keeps one
+detector per thread, the windows are planned in one numba call (:func:`_window_plan`)
+and the per-window DTs share one aligned scratch buffer. Measured against the module
+without them on the 12 office frames of benchmarks/tensors.py and their ROIs (warm
+memory, CPU ms, median of frames, min of 5): ROIs 20.6 → 18.9 ms per frame (Edge
+5.7 → 4.0), whole frame 151 → 148 ms; same bits in every tensor.
 """
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -115,6 +122,9 @@ def minor_offsets(n_bins: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray, 
 
 
 # --------------------------------------------------------------------------- edges
+_LSD = threading.local()
+
+
 def detect_segments(image: np.ndarray, min_length_px: float = 0.0) -> np.ndarray:
     """LSD line segments of a greyscale uint8 image: (S, 4) float32 (x0, y0, x1, y1), px of ``image``.
 
@@ -131,7 +141,11 @@ def detect_segments(image: np.ndarray, min_length_px: float = 0.0) -> np.ndarray
     9.2 cm within 5 m). A sub-pixel distance transform would make the correction
     count; it is not done.
     """
-    lsd = cv2.createLineSegmentDetector()
+    lsd = getattr(_LSD, "detector", None)
+    if lsd is None:  # one detector per thread (not thread-safe): a fresh one costs its
+        # first detect ~40-90 us more on ROI crops; reused, it returns the same segments
+        # (tests/test_chamfer.py)
+        lsd = _LSD.detector = cv2.createLineSegmentDetector()
     lines = lsd.detect(np.ascontiguousarray(image))[0]
     if lines is None:
         return np.zeros((0, 4), np.float32)
@@ -202,56 +216,126 @@ def edge_windows(segs: np.ndarray, shape: tuple[int, int], n_bins: int, truncate
     bin i's edges, and a pixel inside a window is farther than ``truncate_px`` from
     the edges of the bin's other windows; so the truncated DT of each window drawn
     alone, with ``truncate_px`` elsewhere, equals the truncated DT of the whole image.
-    Returns a list of ``(bin, (x0, y0, x1, y1), binary window uint8 0 = edge)``.
+    Returns a list of ``(bin, (x0, y0, x1, y1), binary window uint8 0 = edge)``, by bin.
+    Boxes, grouping and end points are one numba call (:func:`_window_plan`): the numpy
+    and Python merge steps it replaces cost ~100 us per call, as much as LSD on a small ROI.
     """
     h, w = shape
     out = []
     if len(segs) == 0:
         return out
-    r = int(math.ceil(truncate_px)) + 2
+    segs = np.asarray(segs, np.float32).reshape(-1, 4)
     bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n_bins)
-    lo = np.floor(np.minimum(segs[:, :2], segs[:, 2:])).astype(np.int64) - r
-    hi = np.ceil(np.maximum(segs[:, :2], segs[:, 2:])).astype(np.int64) + r + 1
-    boxes = np.concatenate([np.maximum(lo, 0), np.minimum(hi, [w, h])], axis=1)
-    # segments farther than the truncation from the image (possible for projected
-    # templates, not for LSD's) affect no pixel
-    reach = (boxes[:, 0] < boxes[:, 2]) & (boxes[:, 1] < boxes[:, 3])
     shift = 4  # sub-pixel endpoints (cv2.line fixed point, 1/16 px)
-    for b in np.unique(bins[reach]):
-        idx = np.nonzero((bins == b) & reach)[0]
-        groups = [([int(k)], boxes[k].copy()) for k in idx]
-        merged = True
-        while merged:  # few segments per bin: quadratic merging is cheap
-            merged = False
-            for a in range(len(groups)):
-                for c in range(a + 1, len(groups)):
-                    A, C = groups[a][1], groups[c][1]
-                    if A[0] < C[2] and C[0] < A[2] and A[1] < C[3] and C[1] < A[3]:
-                        groups[a] = (groups[a][0] + groups[c][0],
-                                     np.concatenate([np.minimum(A[:2], C[:2]), np.maximum(A[2:], C[2:])]))
-                        del groups[c]
-                        merged = True
-                        break
-                if merged:
-                    break
-        for members, (x0, y0, x1, y1) in groups:
-            win = np.full((y1 - y0, x1 - x0), 255, np.uint8)
-            pts = np.round((segs[members].astype(np.float64) - [x0, y0, x0, y0]) * (1 << shift)).astype(np.int64)
-            for a_, b_, c_, d_ in pts:
-                cv2.line(win, (int(a_), int(b_)), (int(c_), int(d_)), 0, 1, cv2.LINE_8, shift)
-            out.append((int(b), (int(x0), int(y0), int(x1), int(y1)), win))
+    pts = np.round(segs.astype(np.float64) * (1 << shift)).astype(np.int64)
+    first, gbox, gbin, pts = _window_plan(segs, bins, pts, w, h, int(math.ceil(truncate_px)) + 2, shift)
+    first, pts_l = first.tolist(), pts.tolist()
+    for g, ((x0, y0, x1, y1), b) in enumerate(zip(gbox.tolist(), gbin.tolist())):
+        win = np.full((y1 - y0, x1 - x0), 255, np.uint8)
+        for a_, b_, c_, d_ in pts_l[first[g]:first[g + 1]]:
+            cv2.line(win, (a_, b_), (c_, d_), 0, 1, cv2.LINE_8, shift)
+        out.append((b, (x0, y0, x1, y1), win))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_plan(segs, bins, pts, w, h, r, shift):
+    """The windows of :func:`edge_windows`.
+
+    Each segment's box (end points' floor/ceil grown by ``r`` px, clipped to the w×h
+    image; segments whose box is empty — beyond the truncation reach of the image — are
+    left out). Per bin, boxes are added one at a time; a new box absorbs every window it
+    overlaps (growing to their bounding box) until it overlaps none, so a bin's windows
+    stay pairwise disjoint; each merge is forced (two overlapping boxes end in one
+    window in any disjoint grouping), so this is the unique finest such grouping.
+    Returns ``first`` (G+1,), ``box`` (G, 4) x0,y0,x1,y1, ``bin`` (G,) and ``pts`` (S', 4):
+    window g holds rows ``first[g]:first[g+1]`` of ``pts``, the 1/2^shift px end points
+    relative to the window's origin; windows by ascending bin.
+    """
+    S = segs.shape[0]
+    box = np.empty((S, 4), np.int64)
+    keep = np.empty(S, np.int64)
+    ns = 0
+    for k in range(S):
+        x0 = max(int(math.floor(min(segs[k, 0], segs[k, 2]))) - r, 0)
+        y0 = max(int(math.floor(min(segs[k, 1], segs[k, 3]))) - r, 0)
+        x1 = min(int(math.ceil(max(segs[k, 0], segs[k, 2]))) + r + 1, w)
+        y1 = min(int(math.ceil(max(segs[k, 1], segs[k, 3]))) + r + 1, h)
+        box[k, 0], box[k, 1], box[k, 2], box[k, 3] = x0, y0, x1, y1
+        if x0 < x1 and y0 < y1:
+            keep[ns] = k
+            ns += 1
+    idx = keep[:ns][np.argsort(bins[keep[:ns]], kind="mergesort")]
+    parent = np.arange(ns)
+    gb = box[idx].copy()
+    alive = np.zeros(ns, np.bool_)
+    s = 0
+    while s < ns:
+        e = s
+        while e < ns and bins[idx[e]] == bins[idx[s]]:
+            e += 1
+        for k in range(s, e):
+            alive[k] = True
+            changed = True
+            while changed:
+                changed = False
+                for g in range(s, k):
+                    if alive[g] and gb[g, 0] < gb[k, 2] and gb[k, 0] < gb[g, 2] \
+                            and gb[g, 1] < gb[k, 3] and gb[k, 1] < gb[g, 3]:
+                        gb[k, 0] = min(gb[k, 0], gb[g, 0])
+                        gb[k, 1] = min(gb[k, 1], gb[g, 1])
+                        gb[k, 2] = max(gb[k, 2], gb[g, 2])
+                        gb[k, 3] = max(gb[k, 3], gb[g, 3])
+                        alive[g] = False
+                        parent[g] = k
+                        changed = True
+        s = e
+    wid = np.full(ns, -1)
+    n_w = 0
+    for k in range(ns):
+        if alive[k]:
+            wid[k] = n_w
+            n_w += 1
+    count = np.zeros(n_w + 1, np.int64)
+    group = np.empty(ns, np.int64)
+    for k in range(ns):
+        root = k
+        while not alive[root]:
+            root = parent[root]
+        group[k] = wid[root]
+        count[wid[root] + 1] += 1
+    first = np.cumsum(count)
+    out_box = np.empty((n_w, 4), np.int64)
+    out_bin = np.empty(n_w, np.int64)
+    for k in range(ns):
+        if alive[k]:
+            out_box[wid[k]] = gb[k]
+            out_bin[wid[k]] = bins[idx[k]]
+    out_pts = np.empty((ns, 4), np.int64)
+    fill = first[:-1].copy()
+    for k in range(ns):  # segments in their original order within a window (drawing order)
+        g = group[k]
+        j = fill[g]
+        fill[g] += 1
+        sx, sy = out_box[g, 0] << shift, out_box[g, 1] << shift
+        q = idx[k]
+        out_pts[j, 0], out_pts[j, 1] = pts[q, 0] - sx, pts[q, 1] - sy
+        out_pts[j, 2], out_pts[j, 3] = pts[q, 2] - sx, pts[q, 3] - sy
+    return first, out_box, out_bin, out_pts
 
 
 def windowed_distance_transforms(windows, shape, n_bins: int, truncate_px: float,
                                  mask="precise") -> np.ndarray:
     """Truncated per-bin DT from :func:`edge_windows`: (N, h, w) float32, px."""
     h, w = shape
-    out = np.full((n_bins, h, w), np.float32(truncate_px), np.float32)
+    t = np.float32(truncate_px)
+    out = np.full((n_bins, h, w), t, np.float32)
     msk = _dist_mask(mask)
+    if windows:  # one aligned scratch for all windows (each DT starts at its aligned base)
+        buf = _aligned_empty((max(win.size for _, _, win in windows),))
     for b, (x0, y0, x1, y1), win in windows:
-        d = _dist(win, msk)
-        np.minimum(d, np.float32(truncate_px), out=out[b, y0:y1, x0:x1])
+        d = cv2.distanceTransform(win, cv2.DIST_L2, msk, dst=buf[:win.size].reshape(win.shape))
+        np.minimum(d, t, out=out[b, y0:y1, x0:x1])
     return out
 
 

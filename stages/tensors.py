@@ -78,7 +78,7 @@ import pandas as pd
 from lampflow import chamfer
 from lampflow.artifacts import ArrayTree, to_jsonable
 from lampflow.templatedb import nearest_views, view_slice
-from lampflow.transforms import pose_from_row
+from lampflow.transforms import POSE_COLUMNS, pose_from_row
 
 DEFAULT_PARAMS: dict[str, Any] = {
     "n_bins": 60,
@@ -128,7 +128,7 @@ def kept_hypotheses(candidates: pd.DataFrame) -> pd.DataFrame:
     """The candidate rows that go on to the tensors (``kept`` and with a model)."""
     if candidates is None or len(candidates) == 0:
         return candidates.iloc[0:0] if candidates is not None else pd.DataFrame()
-    m = candidates["kept"].astype(bool) & (candidates["model_id"].astype(str) != "")
+    m = candidates["kept"].to_numpy(bool) & (candidates["model_id"].astype(str).to_numpy() != "")
     return candidates[m]
 
 
@@ -141,7 +141,12 @@ def hypothesis_boxes(camera, candidates: pd.DataFrame, templates: ArrayTree,
     boxes, dropped = {}, {}
     models = set(templates.attrs.get("", {}).get("models", []))
     W, H = camera.width, camera.height
-    for row in kept_hypotheses(candidates).itertuples(index=False):
+    kept = kept_hypotheses(candidates)
+    if len(kept) == 0:
+        return boxes, dropped
+    # only the columns used: itertuples over the whole candidates table (object columns)
+    # cost ~half of the planning time
+    for row in kept[["hyp_id", "model_id", *POSE_COLUMNS]].itertuples(index=False):
         hyp = int(row.hyp_id)
         if row.model_id not in models:
             dropped[hyp] = "unknown_model"
@@ -149,8 +154,8 @@ def hypothesis_boxes(camera, candidates: pd.DataFrame, templates: ArrayTree,
         T = pose_from_row(row._asdict())
         db_model = templates.subtree(f"models/{row.model_id}")
         views, _ = nearest_views(db_model, T, k=view_neighbours)
-        uv = [project_template(camera, T, view_slice(db_model, int(v), "segments")) for v in views]
-        uv = np.concatenate(uv) if uv else np.zeros((0, 4))
+        segs = [np.asarray(view_slice(db_model, int(v), "segments"), np.float64).reshape(-1, 6) for v in views]
+        uv = project_template(camera, T, np.concatenate(segs) if segs else np.zeros((0, 6)))  # one call
         uv = uv[np.isfinite(uv).all(axis=1)].reshape(-1, 2)
         if len(uv) == 0:
             dropped[hyp] = "empty_template"
@@ -220,12 +225,15 @@ def merge_boxes(rois: list[dict], mode: str = "auto") -> list[dict]:
 def plan_rois(camera, candidates: pd.DataFrame, templates: ArrayTree, params: dict) -> tuple[list[dict], dict]:
     """ROIs of a frame: per blob the union of its hypotheses' boxes + margin, clipped, merged."""
     p = {**DEFAULT_PARAMS, **(params or {})}
-    boxes, dropped = hypothesis_boxes(camera, candidates, templates, int(p["view_neighbours"]))
+    if candidates is not None and len(candidates):  # the columns used (pandas row ops on the
+        # whole table cost more than the projections)
+        candidates = candidates[["kept", "model_id", "hyp_id", "blob_id", *POSE_COLUMNS]]
     kept = kept_hypotheses(candidates)
+    boxes, dropped = hypothesis_boxes(camera, kept, templates, int(p["view_neighbours"]))
     margin = int(p["roi_margin_px"])
     W, H = camera.width, camera.height
     per_blob: dict[int, dict] = {}
-    for row in kept.itertuples(index=False):
+    for row in (kept[["hyp_id", "blob_id"]] if len(kept) else kept).itertuples(index=False):
         hyp = int(row.hyp_id)
         if hyp not in boxes:
             continue

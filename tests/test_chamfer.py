@@ -1,5 +1,6 @@
 """Tests of lampflow.chamfer: DT3_V / IDT3_V against brute-force evaluations of their definitions."""
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -60,6 +61,83 @@ def test_windowed_dt_equals_full_image_dt_and_exact_edt():
     for i in np.unique(ch.direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]))):
         ref = np.minimum(ndimage.distance_transform_edt(edges[i] != 0), trunc)
         np.testing.assert_allclose(full[i], ref, atol=1e-3)
+
+
+
+def _reference_windows(segs, shape, n, trunc):
+    """Plain-Python grouping by definition: per bin, merge any two overlapping grown boxes
+    into their bounding box until none overlap (what edge_windows' numba plan must give)."""
+    h, w = shape
+    r = int(math.ceil(trunc)) + 2
+    out = set()
+    bins = ch.direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n)
+    for b in set(bins.tolist()):
+        boxes = []
+        for x0, y0, x1, y1 in segs[bins == b]:
+            bx = (max(math.floor(min(x0, x1)) - r, 0), max(math.floor(min(y0, y1)) - r, 0),
+                  min(math.ceil(max(x0, x1)) + r + 1, w), min(math.ceil(max(y0, y1)) + r + 1, h))
+            if bx[0] < bx[2] and bx[1] < bx[3]:
+                boxes.append(bx)
+        merged = True
+        while merged:
+            merged = False
+            for i in range(len(boxes)):
+                for j in range(i + 1, len(boxes)):
+                    A, C = boxes[i], boxes[j]
+                    if A[0] < C[2] and C[0] < A[2] and A[1] < C[3] and C[1] < A[3]:
+                        boxes[i] = (min(A[0], C[0]), min(A[1], C[1]), max(A[2], C[2]), max(A[3], C[3]))
+                        del boxes[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        out |= {(int(b), tuple(int(v) for v in bx)) for bx in boxes}
+    return out
+
+
+@pytest.mark.parametrize("n,trunc,seed", [(60, 30.0, 0), (12, 8.0, 1), (6, 4.5, 2)])
+def test_edge_windows_equal_the_definition_and_give_the_full_image_dt(n, trunc, seed):
+    # many segments, some partly or wholly off the image (beyond the truncation reach),
+    # few bins and short truncations so that a bin has several windows and chains of merges
+    rng = np.random.default_rng(seed)
+    shape = (90, 130)
+    segs = _random_segments(rng, 150, -60, 190, 40).astype(np.float32)
+    wins = ch.edge_windows(segs, shape, n, trunc)
+    assert {(b, box) for b, box, _ in wins} == _reference_windows(segs, shape, n, trunc)
+    assert len(wins) > len({b for b, _, _ in wins})  # some bin has several windows
+    full_edges = ch.draw_orientation_images(segs, shape, n)
+    for b, (x0, y0, x1, y1), win in wins:  # a window's drawing = the bin's image there
+        np.testing.assert_array_equal(win, full_edges[b, y0:y1, x0:x1])
+    for i in range(n):  # outside the windows a bin has no edge pixel
+        inside = np.zeros(shape, bool)
+        for b, (x0, y0, x1, y1), _ in wins:
+            inside[y0:y1, x0:x1] |= b == i
+        assert (full_edges[i][~inside] == 255).all()
+    for mask in ("precise", 5):
+        got = ch.windowed_distance_transforms(wins, shape, n, trunc, mask)
+        np.testing.assert_allclose(got, ch.distance_transforms(full_edges, trunc, mask), atol=1e-4)
+    assert ch.edge_windows(np.zeros((0, 4), np.float32), shape, n, trunc) == []
+
+
+def test_reused_lsd_detector_finds_what_a_fresh_one_finds():
+    # detect_segments keeps one LSD per thread; its output must not depend on earlier calls
+    img = _rect_image()
+    crops = [img, img[10:90, 20:150], img[:40, :60], np.full((30, 30), 77, np.uint8), img[5:115, 3:100]]
+
+    def fresh(c):
+        lines = cv2.createLineSegmentDetector().detect(np.ascontiguousarray(c))[0]
+        return np.zeros((0, 4), np.float32) if lines is None else lines.reshape(-1, 4)
+
+    ref = [fresh(c) for c in crops]
+    assert sum(len(r) > 0 for r in ref) >= 4
+    for order in (crops, crops[::-1]):
+        got = [ch.detect_segments(c) for c in order]
+        for g, r in zip(got, ref if order is crops else ref[::-1]):
+            np.testing.assert_array_equal(g, r)
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(ch.detect_segments, crops * 3))
+    for g, r in zip(got, ref * 3):
+        np.testing.assert_array_equal(g, r)
 
 
 def _brute_segment_sum(dt3, seg, b, trunc):
