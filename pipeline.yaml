@@ -176,6 +176,18 @@ stages:
       min_depth_m: 0.1          # cheirality bound on t_z
       tensor: dt3_smooth        # ROI array the residual reads (dt3_smooth | dt3)
       optimizer: lm             # compiled trust-region LM (lampflow.d2co._lm_round) | scipy (least_squares trf, the reference: same minima, tests/test_d2co.py)
+      polish: winner            # sub-pixel polish of the identified model's pose on the ROI's LSD segments (lampflow.d2co.polish_pose) | all | none. Demo 150 fr: pose <=5 m median 9.08 -> 3.74 cm; lab s303: 8.82 -> 7.60 cm (rotation 4.6 -> 5.9 deg); ids unchanged (stages/refinement.py)
+      polish_max_dist_px: 2.0   # px gate of a point -> segment-line association (3, 4: worse on both surveys)
+      polish_angle_tol_deg: 10.0    # direction tolerance of that association
+      polish_huber_px: 0.5      # px, Huber delta of the polish's point-to-line residuals
+      polish_rounds: 4          # association rounds (stop early when they repeat)
+      polish_max_step_px: 4.0   # px; a polish moving any point further is discarded (local correction only)
+      polish_max_phi_loss: 0.0  # the polished pose is kept only when its phi is not lower than this below D2CO's (1.0 = always: lab lost 1 correct id)
+      polish_shoulder: true     # emitter-outline points use the saturation shoulder of the image profile, not LSD's glare edge (d2co.saturation_shoulder)
+      polish_shoulder_drop: 6.0 # grey levels below the plateau that mark the shoulder (3, 12: worse)
+      polish_glare_level: 240.0 # segments whose brighter side (1.5 px off) is >= this are glare edges, not matched; 0: off
+      polish_lsd_offset_px: 0.125   # added to LSD coordinates (OpenCV LSD at scale 0.8: -0.125 px, lampflow/chamfer.py)
+      max_depth_change: 0.0     # >0: a model whose refined |t| left its start's by more than this fraction scores phi 0. 0.25: ids within 10 m/>=10 deg demo 257/260 -> 259/260, lab s303 240/263 -> 244/266, but demo all-elevation 264/274 -> 261/274 (model_1 at 9.7 deg, whose area-scaled start is wrong, rejected): off
     code: [stages/refinement.py, lampflow/d2co.py, lampflow/templatedb.py, lampflow/transforms.py]
 
   fusion:

@@ -8,7 +8,8 @@ FDCM's coarse poses are off by a median 5–20 cm, so try ``--sigma-t 0.05``), t
 for *every* catalogue model (so all models are refined and the scores alone identify the
 lamp), the ROI tensor is built with lampflow.chamfer over the projected bounding box of
 all models with the ``tensors`` stage's parameters; then ``refine_detections`` runs
-exactly as in the pipeline. This isolates refinement +
+exactly as in the pipeline (with the ROI's LSD segments, so the sub-pixel polish runs
+too; ``--param polish=none`` to compare). This isolates refinement +
 scoring from the candidates/selection stages. Prints identification accuracy, pose
 error vs ground truth (emitter symmetry accounted for), ROC AUC of the score
 (correct vs wrong identification), ms per refined candidate and per frame, iterations,
@@ -139,6 +140,7 @@ def main() -> None:
                                          penalty_px_per_bin=float(tp["penalty_px_per_bin"]),
                                          dt_mask=tp["dt_mask"], min_segment_px=float(tp["min_segment_px"]))
             tensors[f"roi_{b}/dt3_smooth"] = tens.dt3_smooth
+            tensors[f"roi_{b}/segments"] = tens.segments  # the polish's input (stages/refinement.py)
             x0, y0, x1, y1 = tens.box
             rois.append({"roi_id": b, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "blob_ids": json.dumps([b])})
             for k, m in enumerate(models):

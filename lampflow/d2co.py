@@ -31,6 +31,10 @@ edge under it), a point that projects outside the image scores a fixed
 intensity slope per pixel with intensities scaled to [0, 1] (Scharr response / 32), so the
 threshold does not depend on the frame size or on the brightest edge in view.
 
+After D²CO, :func:`polish_pose` optionally polishes the pose to sub-pixel accuracy on the
+ROI's LSD segments (point-to-line ICP with a gate; the saturated emitter's outline taken
+at :func:`saturation_shoulder`), see the section "Sub-pixel polish" below.
+
 Orientation convention: angles are image angles ``atan2(dv, du)`` in radians (image
 x right, y down), taken mod π. The tensor is indexed by the *edge direction* angle with
 bin ``k = floor(θ·N/π)`` (bin centres at ``(k + ½)·π/N``), as built by
@@ -1053,3 +1057,368 @@ def _edge_coverage_dt(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, reg
         rec = float(np.mean(d_mod[img_bins[ev, eu], ev, eu] <= radius_px))
     f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
     return Coverage(prec, rec, f, int(len(ev)))
+
+
+# --------------------------------------------------------------------------------------
+# Sub-pixel polish on the ROI's line segments (after the DT3 refinement)
+#
+# DT3 is built from segments rasterised to integer pixels (lampflow.chamfer: LINE_8), and
+# a bilinear V has its minimum at a pixel node, so the D²CO minimum is only pixel-accurate
+# (±0.5 px per straight edge); its Huber loss also keeps a unit pull on template edges
+# with no image edge under them (a housing against a same-grey background) from up to the
+# truncation distance. The polish minimises instead, over the same 6-DoF pose, the exact
+# signed distance (px) of each projected template point to the *line* of the LSD segment
+# of similar direction it lies on (ICP point-to-line: associations fixed within a round,
+# re-made between rounds), with a gate — a point with no such segment within
+# ``max_dist_px`` has no residual at all. Hand-written (numba): ~20 segments × 300 points
+# and a 6×6 Levenberg–Marquardt per round, a few µs each, where a scipy/KD-tree round trip
+# would cost more than the whole D²CO refinement.
+
+
+@dataclass
+class SegmentSet:
+    """Image line segments for :func:`polish_pose`: start points ``a`` (S,2) px, unit
+    directions ``d`` (S,2), unit normals ``n`` (S,2), lengths (S,) px, direction angles
+    ``angle`` (S,) rad in [0, π)."""
+
+    a: np.ndarray
+    d: np.ndarray
+    n: np.ndarray
+    length: np.ndarray
+    angle: np.ndarray
+
+    @classmethod
+    def from_array(cls, segs: np.ndarray, offset_px: float = 0.0,
+                   min_length_px: float = 0.0) -> "SegmentSet":
+        """From (S,4) ``(x0, y0, x1, y1)`` frame px (the tensors stage's ``segments``);
+        ``offset_px`` is added to every coordinate (OpenCV's LSD at scale 0.8 reports
+        edges 0.125 px up-left of the pixel-centre convention, lampflow.chamfer)."""
+        s = np.asarray(segs, np.float64).reshape(-1, 4) + float(offset_px)
+        e = s[:, 2:] - s[:, :2]
+        L = np.hypot(e[:, 0], e[:, 1])
+        keep = L > max(float(min_length_px), 1e-9)
+        s, e, L = s[keep], e[keep], L[keep]
+        d = e / L[:, None]
+        return cls(a=np.ascontiguousarray(s[:, :2]), d=np.ascontiguousarray(d),
+                   n=np.ascontiguousarray(np.stack([-d[:, 1], d[:, 0]], axis=1)),
+                   length=np.ascontiguousarray(L),
+                   angle=np.ascontiguousarray(np.mod(np.arctan2(d[:, 1], d[:, 0]), np.pi)))
+
+    def __len__(self) -> int:
+        return len(self.length)
+
+    def subset(self, keep: np.ndarray) -> "SegmentSet":
+        keep = np.asarray(keep, bool)
+        return SegmentSet(*(np.ascontiguousarray(x[keep]) for x in (self.a, self.d, self.n, self.length, self.angle)))
+
+    def bright_side(self, image: np.ndarray, offset_px: float = 1.5, n_samples: int = 5) -> np.ndarray:
+        """(S,) median over ``n_samples`` points along each segment of the brighter of the
+        two image intensities (bilinear) ``offset_px`` either side of it: a segment on the
+        boundary of a saturated region has ~255 there (the lit emitter's outline, dilated
+        by saturation and glare)."""
+        if not len(self):
+            return np.zeros(0)
+        f = (np.arange(n_samples) + 0.5) / n_samples
+        q = self.a[:, None, :] + f[None, :, None] * self.length[:, None, None] * self.d[:, None, :]
+        side = []
+        for sgn in (1.0, -1.0):
+            pq = (q + sgn * offset_px * self.n[:, None, :]).reshape(-1, 2).astype(np.float32)
+            side.append(cv2.remap(np.asarray(image, np.float32), pq[:, :1].copy(), pq[:, 1:].copy(),
+                                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(len(self), n_samples))
+        return np.median(np.maximum(side[0], side[1]), axis=1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _associate(uv, th, A, D, N, L, ang, ang_tol, max_dist, ext, idx):
+    """For each point (uv, direction θ): the segment of direction within ``ang_tol`` (mod π)
+    whose extent (± ``ext`` px along it) holds the point's foot and whose line is nearest,
+    if nearer than ``max_dist`` (px); −1 if none. Returns the number associated."""
+    cnt = 0
+    for i in range(uv.shape[0]):
+        t = th[i] - math.pi * math.floor(th[i] / math.pi)
+        best = -1
+        bd = max_dist
+        for j in range(A.shape[0]):
+            da = abs(t - ang[j])
+            da = min(da, math.pi - da)
+            if da > ang_tol:
+                continue
+            px = uv[i, 0] - A[j, 0]
+            py = uv[i, 1] - A[j, 1]
+            s = px * D[j, 0] + py * D[j, 1]
+            if s < -ext or s > L[j] + ext:
+                continue
+            dp = abs(px * N[j, 0] + py * N[j, 1])
+            if dp < bd:
+                bd = dp
+                best = j
+        idx[i] = best
+        if best >= 0:
+            cnt += 1
+    return cnt
+
+
+@numba.njit(cache=True, nogil=True)
+def _line_residuals(R, t, P, w, cam, A, N, idx, r, J):
+    """Signed distance (px) of each associated projected point to its segment's line,
+    and its Jacobian w.r.t. (ω, t) (ω left-multiplying R); ``w`` per-point weights
+    (applied to r and J). Returns Σ (w·r)² ."""
+    c = 0.0
+    for i in range(P.shape[0]):
+        j = idx[i]
+        if j < 0:
+            r[i] = 0.0
+            for k in range(6):
+                J[i, k] = 0.0
+            continue
+        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
+        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
+        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
+        u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
+        nx, ny = N[j, 0], N[j, 1]
+        wi = w[i]
+        r[i] = wi * (nx * (u - A[j, 0]) + ny * (v - A[j, 1]))
+        g0 = wi * (nx * a0 + ny * c0)
+        g1 = wi * (nx * a1 + ny * c1)
+        g2 = wi * (nx * a2 + ny * c2)
+        J[i, 0] = Y1 * g2 - Y2 * g1
+        J[i, 1] = Y2 * g0 - Y0 * g2
+        J[i, 2] = Y0 * g1 - Y1 * g0
+        J[i, 3] = g0
+        J[i, 4] = g1
+        J[i, 5] = g2
+        c += r[i] * r[i]
+    return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _huber_cost(r, delta):
+    c = 0.0
+    for i in range(r.shape[0]):
+        a = abs(r[i])
+        c += a * a if a <= delta else 2 * delta * a - delta * delta
+    return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior, acc0):
+    """Levenberg–Marquardt (IRLS Huber, δ px) on the point-to-line residuals with fixed
+    associations, from (R, t); ``prior`` (6,6) PSD adds the quadratic pull ΔxᵀQΔx (px²) to
+    an anchor pose, Δx the (ω, Δt) from the anchor, ``acc0`` at the start (steps add up:
+    first order in ω).
+    Returns (R, t, iterations, cost)."""
+    n = P.shape[0]
+    r = np.empty(n)
+    J = np.empty((n, 6))
+    rn = np.empty(n)
+    Jn = np.empty((n, 6))
+    H = np.empty((6, 6))
+    g = np.empty(6)
+    R0 = R.copy()
+    t0 = t.copy()
+    acc = acc0.copy()  # accumulated (ω, Δt) from the anchor, for the prior
+    Q = prior
+    _line_residuals(R, t, P, w, cam, A, N, idx, r, J)
+    cost = _huber_cost(r, delta)
+    cost += acc @ (Q @ acc)
+    lam = 1e-3
+    it = 0
+    while it < max_iter:
+        it += 1
+        H[:, :] = 0.0
+        g[:] = 0.0
+        for i in range(n):
+            ai = abs(r[i])
+            wi = 1.0 if ai <= delta else delta / ai
+            for a in range(6):
+                g[a] += wi * r[i] * J[i, a]
+                for b in range(a, 6):
+                    H[a, b] += wi * J[i, a] * J[i, b]
+        for a in range(6):
+            for b in range(a):
+                H[a, b] = H[b, a]
+        H += Q
+        g += Q @ acc
+        improved = False
+        for _ in range(10):
+            M = H.copy()
+            for a in range(6):
+                M[a, a] += lam * max(H[a, a], 1e-12)
+            s = np.linalg.solve(M, -g)
+            Rn = _rotvec_left(s[:3], R)
+            tn = t + s[3:]
+            if tn[2] < min_depth:
+                lam *= 4.0
+                continue
+            _line_residuals(Rn, tn, P, w, cam, A, N, idx, rn, Jn)
+            cn = _huber_cost(rn, delta)
+            an = acc + s
+            cn += an @ (Q @ an)
+            if cn < cost:
+                R, t = Rn, tn
+                r, rn = rn, r
+                J, Jn = Jn, J
+                acc += s
+                small = cost - cn < 1e-10 * (1.0 + cost)
+                cost = cn
+                lam = max(lam / 3.0, 1e-9)
+                improved = True
+                break
+            lam *= 4.0
+        if not improved or small:
+            break
+        sn = s[0] ** 2 + s[1] ** 2 + s[2] ** 2 + 1e4 * (s[3] ** 2 + s[4] ** 2 + s[5] ** 2)
+        if sn < 1e-12:  # < 1 µrad and 0.01 mm
+            break
+    return R, t, it, cost, acc
+
+
+def saturation_shoulder(image: np.ndarray, uv: np.ndarray, theta: np.ndarray, *,
+                        search_px: float = 4.0, step_px: float = 0.25, drop: float = 6.0,
+                        min_plateau: float = 230.0, min_contrast: float = 40.0):
+    """Where each point's intensity profile across its edge leaves saturation.
+
+    The lit emitter is saturated, and saturation plus glare spread its light outwards: the
+    grey-level step an edge detector (LSD) finds lies ≈ 1.5 px outside the emitter's true
+    outline (measured on the demo survey at ground-truth poses: the median profile across
+    the rim is flat at the clip level up to the outline, then decays over 2–3 px, with its
+    half level and steepest slope 1.5 px out). The outline is where the profile *leaves*
+    the plateau: the first crossing of (plateau − ``drop``) going outwards.
+
+    For each point ``uv`` (N,2) px with projected edge direction ``theta`` (N,), the profile
+    is sampled (bilinear) along the edge normal over ±``search_px``; the bright side is
+    "inside". Returns ``(ok, s, n)``: ``ok`` (N,) bool — a plateau ≥ ``min_plateau`` on the
+    inside end, a crossing, and ≥ ``min_contrast`` grey levels of fall by the outside end;
+    ``s`` (N,) px signed offset of the crossing along ``n``; ``n`` (N,2) the unit normal
+    pointing outwards (from the bright side)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    n = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
+    xs = np.arange(-search_px, search_px + 1e-9, step_px)
+    img = np.asarray(image, np.float32)
+    q = (uv[:, None, :] + xs[None, :, None] * n[:, None, :]).reshape(-1, 2).astype(np.float32)
+    prof = cv2.remap(img, q[:, :1].copy(), q[:, 1:].copy(), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(len(uv), len(xs))
+    flip = prof[:, 0] < prof[:, -1]  # bright side must be at negative x
+    prof[flip] = prof[flip, ::-1]
+    n[flip] *= -1
+    plateau = prof[:, 0]
+    level = plateau - drop
+    below = prof < level[:, None]
+    k = np.argmax(below, axis=1)  # first sample under the level, from inside
+    ok = (plateau >= min_plateau) & below.any(axis=1) & (k > 0) & (plateau - prof[:, -1] >= min_contrast)
+    k = np.maximum(k, 1)
+    r = np.arange(len(uv))
+    p0, p1 = prof[r, k - 1], prof[r, k]
+    frac = np.where(p0 > p1, (p0 - level) / np.maximum(p0 - p1, 1e-6), 0.0)
+    s = xs[k - 1] + frac * step_px
+    return ok, s, n
+
+
+@dataclass
+class PolishResult:
+    """Outcome of :func:`polish_pose`: the pose, LM iterations over all rounds, the number
+    of points associated in the last round and the RMS point-to-line distance there (px)."""
+
+    T_C_O: np.ndarray
+    iterations: int
+    n_associated: int
+    rms_px: float
+    rounds: int
+
+
+def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
+                point_source: PointSource, *, max_points: int = 300,
+                max_dist_px: float = 2.0, angle_tol_deg: float = 10.0, extend_px: float = 1.0,
+                huber_delta: float = 0.5, rounds: int = 4, iterations: int = 10,
+                min_associated: int = 12, prior_rot: float = 0.0, prior_t: float = 0.0,
+
+                min_depth_m: float = 0.1,
+                weights: Callable | None = None, max_step_px: float = 1.5,
+                image: np.ndarray | None = None, rim: Callable | None = None,
+                rim_drop: float = 6.0, rim_search_px: float = 4.0) -> PolishResult:
+    """Sub-pixel polish of a refined pose on the ROI's line segments (see the section
+    comment above). Each round takes the points of the template view nearest the current
+    pose (``point_source``), projects them, associates each with the segment of similar
+    direction (``angle_tol_deg``) whose line is nearest within ``max_dist_px`` (its foot
+    within the segment ± ``extend_px``), then runs ``iterations`` of LM with those
+    associations fixed. It stops when the associations repeat. With fewer than
+    ``min_associated`` associated points, or when the polished pose moves any used point
+    by more than ``max_step_px`` from where the refined pose put it, the input pose is
+    returned unchanged (the polish is a local correction, not a second search).
+    ``weights(P)`` (optional) gives per-point weights of the residuals. ``prior_rot`` (px
+    per rad) and ``prior_t`` (px per m) pull the pose towards the input one (a residual
+    per unknown; 0 = none): the roll of a long narrow lamp about its axis moves its
+    edges by a fraction of a pixel per degree and is easily dragged by a biased edge.
+
+    Emitter outline: with ``image`` and ``rim(P)`` (bool mask of the template points on the
+    emitter outline), those points are not matched to segments but to the
+    :func:`saturation_shoulder` of the image profile across them (their own target line
+    through the shoulder, along the projected edge), which is where the saturated
+    emitter ends rather than where its glare fades; rim points without a clear shoulder
+    get no residual."""
+    T = np.array(T_init, float)
+    if len(segments) == 0 or camera is None or not numba_supported(camera):
+        return PolishResult(T, 0, 0, float("nan"), 0)
+    cam = camera_vector(camera)
+    presampled = bool(getattr(point_source, "accepts_max_points", False))
+    tol = math.radians(float(angle_tol_deg))
+    total, n_ass, rms, prev, k = 0, 0, float("nan"), None, 0
+    R, t = np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy()
+    P = None
+    acc = np.zeros(6)
+    Q = np.diag(np.array([prior_rot] * 3 + [prior_t] * 3, np.float64) ** 2)
+
+    def points_at(R, t):
+        Tk = np.eye(4)
+        Tk[:3, :3], Tk[:3, 3] = R, t
+        _, P, D = point_source(Tk, max_points=max_points) if presampled else point_source(Tk)
+        idx_s = subsample(len(P), max_points)
+        return np.ascontiguousarray(np.asarray(P, float)[idx_s]), np.asarray(D, float)[idx_s]
+
+    def targets(R, t, P, D):
+        """Association of each point: index into the (segment + rim-target) lines A, N."""
+        uv, th = project_edges(camera, R, t, P, D)
+        idx = np.empty(len(P), np.int64)
+        _associate(uv, th, segments.a, segments.d, segments.n, segments.length,
+                   segments.angle, tol, float(max_dist_px), float(extend_px), idx)
+        A, N = segments.a, segments.n
+        if image is not None and rim is not None:
+            on_rim = np.asarray(rim(P), bool)
+            idx[on_rim] = -1
+            ri = np.flatnonzero(on_rim)
+            if len(ri):
+                ok, sh, nr = saturation_shoulder(image, uv[ri], th[ri], drop=rim_drop, search_px=rim_search_px)
+                ok &= np.abs(sh) <= max_dist_px
+                ri, sh, nr = ri[ok], sh[ok], nr[ok]
+                A = np.ascontiguousarray(np.concatenate([A, uv[ri] + sh[:, None] * nr]))
+                N = np.ascontiguousarray(np.concatenate([N, nr]))
+                idx[ri] = len(segments) + np.arange(len(ri))
+        return idx, A, N, int(np.sum(idx >= 0))
+
+    T_guard = T
+    for k in range(1, int(rounds) + 1):
+        P, D = points_at(R, t)
+        if len(P) == 0:
+            break
+        idx, A, N, n_ass = targets(R, t, P, D)
+        if n_ass < min_associated:
+            break
+        if prev is not None and len(prev) == len(idx) and np.array_equal(prev, idx):
+            break
+        prev = idx
+        w = np.ones(len(P)) if weights is None else np.ascontiguousarray(weights(P), np.float64)
+        R, t, it, c, acc = _polish_round(R, t, P, w, cam, A, N, idx,
+                                         float(huber_delta), int(iterations), float(min_depth_m),
+                                         Q, acc)
+        total += int(it)
+        rms = math.sqrt(2 * c / max(n_ass, 1))  # ~RMS for inliers (Huber cost ~ r² there)
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    if n_ass < min_associated or P is None or not len(P):
+        return PolishResult(T, total, n_ass, rms, k)
+    # local-correction guard: no point of the final set may move more than max_step_px
+    uv0, _ = project_edges(camera, T_guard[:3, :3], T_guard[:3, 3], P, np.zeros_like(P) + [1.0, 0, 0])
+    uv1, _ = project_edges(camera, out[:3, :3], out[:3, 3], P, np.zeros_like(P) + [1.0, 0, 0])
+    if np.max(np.hypot(*(uv1 - uv0).T)) > max_step_px:
+        return PolishResult(T, total, n_ass, rms, k)
+    return PolishResult(out, total, n_ass, rms, k)

@@ -33,6 +33,19 @@ Scores per refined model:
   model point explains; F = their harmonic mean. φ alone cannot see a smaller model whose
   outline fits inside a bigger lamp (model_3 in model_1, model_1 in model_4): recall can.
 
+Sub-pixel polish (``polish: winner``, lampflow.d2co.polish_pose): the identified model's
+D²CO pose is polished on the ROI's LSD segments (tensors stage ``roi_{i}/segments``):
+point-to-line residuals of the template points to segments of similar direction within a
+2 px gate, segments along a saturated region (the emitter's glare edge, ≈ 1.5 px outside
+its outline) not matched, and the emitter-outline points matched to the image profile's
+saturation shoulder instead (d2co.saturation_shoulder). The polished pose is kept only
+when its φ is not lower (``polish_max_phi_loss``) and it moves no point by more than
+``polish_max_step_px``; φ, ``scores`` and the pose are then the polished pose's, while
+identification, coverage and ``id_score`` stay those of the D²CO poses. Measured (same
+cached inputs, /tmp/s4c/rerun.py): demo 150 frames, correct ids ≤ 5 m, median 9.08 →
+3.74 cm, 1.64 → 1.47°; lab seed 303: 8.82 → 7.60 cm but 4.61 → 5.92° (roll of the long
+model_1 about its axis); identifications unchanged on both; ≤ 2 m demo 1.0 → 1.5 cm.
+
 The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F); the detection is
 accepted when φ ≥ ``score_threshold`` and F ≥ ``coverage_threshold``. Optional
 coarse-to-fine over models (``prune_after_iterations`` > 0): every model gets that many
@@ -77,9 +90,9 @@ from shapely.geometry import Polygon
 
 from lampflow.artifacts import ArrayTree
 from lampflow.camera import Camera
-from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, edge_coverage,
-                           project_edges, refine_pose, region_edge_pixels, score_points,
-                           subsample)
+from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, SegmentSet,
+                           edge_coverage, polish_pose, project_edges, refine_pose,
+                           region_edge_pixels, score_points, subsample)
 from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row
 
@@ -324,6 +337,67 @@ def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str,
     return cache[name]
 
 
+def _roi_segments(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, params: dict,
+                  cache: dict) -> SegmentSet | None:
+    """The LSD segments (tensors stage: ``roi_{i}/segments``, frame px) of the ROI holding
+    ``blob_id``, as a :class:`lampflow.d2co.SegmentSet` for the polish (``None`` if none)."""
+    if "_roi_of_blob" not in cache:
+        cache["_roi_of_blob"] = _roi_of_blob(rois)
+    r = cache["_roi_of_blob"].get(int(blob_id))
+    if r is None:
+        return None
+    name = f"roi_{int(r.roi_id)}/segments"
+    if name not in tensors:
+        return None
+    key = "_seg_" + name
+    if key not in cache:
+        segs = SegmentSet.from_array(np.asarray(tensors[name]),
+                                     offset_px=float(params.get("polish_lsd_offset_px", 0.125)),
+                                     min_length_px=float(params.get("polish_min_segment_px", 0.0)))
+        glare = float(params.get("polish_glare_level", 240.0))
+        if glare > 0 and "_frame" in cache and len(segs):
+            # segments along a saturated region's boundary: the emitter's glare edge,
+            # ≈ 1.5 px outside its outline (d2co.saturation_shoulder) — not matched
+            segs = segs.subset(segs.bright_side(cache["_frame"]) < glare)
+        cache[key] = segs
+    return cache[key]
+
+
+class RimMask:
+    """Template points (frame O) on a model's emitter outline: within ``tol_m`` of the
+    emitter polygon's boundary in O's xy and of its plane z = 0."""
+
+    def __init__(self, emitter_xy: np.ndarray, tol_m: float = 0.003):
+        from shapely.geometry import LinearRing
+        self.ring = LinearRing(np.asarray(emitter_xy, float)[:, :2])
+        self.tol = float(tol_m)
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        from shapely import distance, points
+        P = np.asarray(P, float)
+        return (np.abs(P[:, 2]) < self.tol) & (distance(self.ring, points(P[:, :2])) < self.tol)
+
+
+def polish_result(m: str, res, segments: SegmentSet | None, views: dict, camera: Camera,
+                  params: dict, frame: np.ndarray | None = None, rim=None):
+    """``res`` with its pose polished on the ROI's segments (:func:`lampflow.d2co.polish_pose`)."""
+    if segments is None or not len(segments):
+        return res
+    pr = polish_pose(segments, camera, res.T_C_O, views[m], max_points=int(params["max_points"]),
+                     max_dist_px=float(params.get("polish_max_dist_px", 2.0)),
+                     angle_tol_deg=float(params.get("polish_angle_tol_deg", 10.0)),
+                     huber_delta=float(params.get("polish_huber_px", 0.5)),
+                     rounds=int(params.get("polish_rounds", 4)),
+                     prior_rot=float(params.get("polish_prior_rot", 0.0)),
+                     prior_t=float(params.get("polish_prior_t", 0.0)),
+                     max_step_px=float(params.get("polish_max_step_px", 1.5)),
+                     min_depth_m=float(params["min_depth_m"]),
+                     image=frame if params.get("polish_shoulder", True) else None, rim=rim,
+                     rim_drop=float(params.get("polish_shoulder_drop", 6.0)))
+    return type(res)(T_C_O=pr.T_C_O, iterations=res.iterations, converged=res.converged,
+                     cost=res.cost, view_id=res.view_id, n_points=res.n_points)
+
+
 def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient, score_opt: dict) -> dict:
     """φ of a refined pose, with the projected points kept for the coverage."""
     _, pts, dirs = views[m](res.T_C_O)
@@ -368,7 +442,9 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         units as ``grad_threshold``), ``exclude_suspension``, ``exclude_behind_emitter``,
         ``reselect_every`` (iterations), ``max_points``, ``min_depth_m``, ``tensor``
         (which ROI array: ``dt3_smooth`` or ``dt3``), ``optimizer`` (``lm`` | ``scipy``,
-        see ``lampflow.d2co.refine_pose``), ``prune_after_iterations``/``prune_keep``.
+        see ``lampflow.d2co.refine_pose``), ``prune_after_iterations``/``prune_keep``,
+        ``max_depth_change`` (0 = off), ``polish`` (winner | all | none) and the
+        ``polish_*`` options of :func:`polish_result` / :func:`_roi_segments` (pipeline.yaml).
         Missing optional keys take the shipped defaults (pipeline.yaml).
 
     Returns
@@ -441,6 +517,29 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         first = dict(opt, max_iterations=prune_it) if 0 < prune_it < opt["max_iterations"] and len(starts) > keep else opt
         results = {m: self_eval(m, refine_pose(tensor, camera, T_start, views[m], **first), views, camera,
                                 gradient, score_opt) for m, T_start in starts}
+        drift_max = float(params.get("max_depth_change", 0.0))
+        if drift_max > 0:
+            for m, T_start in starts:
+                d0 = float(np.linalg.norm(T_start[:3, 3]))
+                d1 = float(np.linalg.norm(results[m]["res"].T_C_O[:3, 3]))
+                if d0 > 0 and abs(d1 - d0) > drift_max * d0:
+                    results[m]["phi"] = 0.0  # left its candidate's depth: not a refinement of it
+        polish = str(params.get("polish", "winner"))
+        roi_tensors["_frame"] = frame
+        segs = _roi_segments(int(blob_id), rois, tensors, params, roi_tensors) if polish != "none" else None
+        if polish != "none" and catalogue is not None:
+            for m in results:
+                poly = emitter_polygon_O(catalogue, m)
+                if "_rim_" + m not in roi_tensors and poly is not None and len(poly) >= 3:
+                    roi_tensors["_rim_" + m] = RimMask(poly)
+        rim_of = (lambda m: roi_tensors.get("_rim_" + m))
+        loss_max = float(params.get("polish_max_phi_loss", 0.0))
+        if polish == "all" and first is opt:
+            for m, v in list(results.items()):
+                pol = self_eval(m, polish_result(m, v["res"], segs, views, camera, params, frame, rim_of(m)),
+                                views, camera, gradient, score_opt)
+                if pol["phi"] >= v["phi"] - loss_max:
+                    results[m] = pol
         score_results(results, edges, params)
         if first is not opt:
             for m in sorted(results, key=lambda m: -results[m]["id"])[:keep]:
@@ -452,6 +551,14 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
             score_results(results, edges, params)
         # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
         best = max(results, key=lambda m: results[m]["id"])
+        if polish == "winner":
+            # the identified model only: its pose polished, φ re-scored at that pose
+            # (identification, coverage and id_score stay those of the D²CO pose)
+            pol = self_eval(best, polish_result(best, results[best]["res"], segs, views, camera, params,
+                                                frame, rim_of(best)),
+                            views, camera, gradient, score_opt)
+            if pol["phi"] >= results[best]["phi"] - loss_max:
+                results[best] = {**results[best], "phi": pol["phi"], "res": pol["res"]}
         b = results[best]
         s, res, cov = b["phi"], b["res"], b["cov"]
         accepted = (s >= float(params["score_threshold"])

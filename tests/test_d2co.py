@@ -14,9 +14,10 @@ from scipy.spatial.transform import Rotation
 
 from lampflow import chamfer
 from lampflow.camera import Camera
-from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, _edge_coverage_dt,
-                           _project_compiled, _project_local, edge_coverage, project_edges,
-                           refine_pose, region_edge_pixels, score_points, score_pose)
+from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, SegmentSet, _associate,
+                           _edge_coverage_dt, _project_compiled, _project_local, edge_coverage,
+                           polish_pose, project_edges, refine_pose, region_edge_pixels,
+                           saturation_shoulder, score_points, score_pose)
 from lampflow.transforms import make_pose, rotation_angle_deg
 
 CAM = Camera(K=np.array([[620.0, 0, 400], [0, 620.0, 300], [0, 0, 1]]), width=800, height=600,
@@ -309,3 +310,107 @@ def test_coverage_window_scan_equals_the_distance_transform_definition():
             assert a == edge_coverage(edges, u, t_, region, radius)
             n_differs += a.precision != 1.0
     assert n_differs > 4  # the cases are not all trivially perfect
+
+
+# --------------------------------------------------------------------------------------
+# Sub-pixel polish on the LSD segments, with the saturated emitter's outline taken at its
+# saturation shoulder (lampflow.d2co.polish_pose / saturation_shoulder)
+
+def draw_saturated_frame(T_C_O, emitter=(0.58, 0.16), housing=(0.70, 0.26), seed=0, ss=8,
+                         emitter_radiance=7.0):
+    """As :func:`draw_frame`, but in linear radiance (1 = saturation) with the emitter far
+    above saturation, through the synthetic camera's own glare and sensor model
+    (lampflow.synth.effects.bloom / sensor: clipped, halo of the over-exposed part)."""
+    from lampflow.synth.effects import bloom, sensor
+    big = np.full((CAM.height * ss, CAM.width * ss), 150 / 255, np.float32)
+
+    def poly(size, value):
+        p, _ = rect_edges(*size, step=0.005)
+        uv = (CAM.project(T_C_O, p) + 0.5) * ss - 0.5
+        cv2.fillPoly(big, [np.round(uv * 16).astype(np.int32)], float(value), cv2.LINE_8, 4)
+
+    poly(housing, 60 / 255)
+    poly(emitter, emitter_radiance)
+    rad = cv2.resize(big, (CAM.width, CAM.height), interpolation=cv2.INTER_AREA)
+    return sensor(bloom(rad), np.random.default_rng(seed))
+
+
+def _outward_offsets(uv, th, T, targets):
+    """Signed offsets (px) of ``targets`` from the points ``uv`` along their outward normals."""
+    c = CAM.project(T, np.zeros((1, 3)))[0]
+    n = np.stack([-np.sin(th), np.cos(th)], 1)
+    n *= np.sign(np.sum(n * (uv - c), 1))[:, None]
+    return np.sum((targets - uv) * n, 1)
+
+
+def test_saturation_shoulder_finds_the_emitter_outline_that_lsd_misses_under_glare():
+    T = true_pose()
+    img = draw_saturated_frame(T)
+    pe, de = rect_edges(0.58, 0.16)
+    keep = np.ones(len(pe), bool)
+    c = np.abs(pe[:, :2]) > np.array([0.58, 0.16]) / 2 - 0.01  # off the corners
+    keep &= ~(c[:, 0] & c[:, 1])
+    pe, de = pe[keep], de[keep]
+    uv, th = project_edges(CAM, T[:3, :3], T[:3, 3], pe, de)
+    ok, s, n = saturation_shoulder(img, uv, th)
+    assert ok.mean() > 0.9
+    c = CAM.project(T, np.zeros((1, 3)))[0]
+    outward = np.sign(np.sum(n * (uv - c), 1))
+    assert np.all(outward[ok] > 0)  # the bright side is the emitter's inside
+    shoulder = np.median(s[ok])
+    # LSD's step on the same edges: the nearest parallel segment's line
+    segs = SegmentSet.from_array(chamfer.detect_segments(img), offset_px=0.125)
+    idx = np.empty(len(pe), np.int64)
+    _associate(uv, th, segs.a, segs.d, segs.n, segs.length, segs.angle, np.radians(10), 4.0, 1.0, idx)
+    have = idx >= 0
+    lsd = np.median(_outward_offsets(uv[have], th[have], T,
+                                     uv[have] - np.sum((uv[have] - segs.a[idx[have]]) * segs.n[idx[have]], 1)[:, None]
+                                     * segs.n[idx[have]]))
+    assert have.mean() > 0.5
+    # measured here: LSD +1.27 px, shoulder −0.56 px (the sensor's blur rounds the
+    # shoulder inwards; on the demo survey's renders, whose glare also pushes the clipped
+    # region out, the shoulder is at 0 … +0.4 px against LSD's +1.4 … +1.8 px)
+    assert lsd > 1.0, lsd                  # the glare boundary lies well outside the outline
+    assert abs(shoulder) < 0.75 and abs(shoulder) < 0.5 * lsd, (shoulder, lsd)
+
+
+def test_polish_brings_the_refined_pose_closer_on_a_saturated_lamp():
+    P, D = lamp_edges()
+    rim = np.zeros(len(P), bool)
+    rim[:len(rect_edges(0.58, 0.16)[0])] = True  # lamp_edges lists the emitter's first
+    errs = {"d2co": [], "polish": []}
+    for seed in range(3):
+        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+        img = draw_saturated_frame(T, seed=seed)
+        tens, dt = tensor_for(img, T)
+        segs = SegmentSet.from_array(tens.segments, offset_px=0.125)
+        segs = segs.subset(segs.bright_side(img) < 240)  # the glare edge is not matched
+        rng = np.random.default_rng(200 + seed)
+        src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+        for _ in range(3):
+            T0 = perturb(T, rng, rot_deg=1.0, trans_m=0.01)
+            res = refine_pose(dt, CAM, T0, src, max_iterations=50)
+            pol = polish_pose(segs, CAM, res.T_C_O, src, max_points=len(P), image=img,
+                              rim=lambda Q: rim[:len(Q)] if len(Q) == len(P) else np.zeros(len(Q), bool),
+                              max_step_px=4.0)
+            assert pol.n_associated >= 12
+            errs["d2co"].append(np.linalg.norm(res.T_C_O[:3, 3] - T[:3, 3]))
+            errs["polish"].append(np.linalg.norm(pol.T_C_O[:3, 3] - T[:3, 3]))
+    d2co, polish = np.median(errs["d2co"]), np.median(errs["polish"])
+    assert polish < 0.6 * d2co, (polish, d2co)
+    assert polish < 0.01, polish
+
+
+def test_polish_leaves_a_pose_alone_without_segments_or_far_off():
+    T = true_pose()
+    P, D = lamp_edges()
+    src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+    empty = SegmentSet.from_array(np.zeros((0, 4)))
+    assert np.array_equal(polish_pose(empty, CAM, T, src).T_C_O, T)
+    img = draw_frame(T)
+    tens, _ = tensor_for(img, T)
+    segs = SegmentSet.from_array(tens.segments)
+    far = T.copy()
+    far[:3, 3] += [0.05, 0.0, 0.0]  # ~12 px off: nothing within the 2 px gate
+    out = polish_pose(segs, CAM, far, src)
+    assert out.n_associated < 12 and np.array_equal(out.T_C_O, far)

@@ -119,7 +119,7 @@ def frame_inputs(model, T, db, rng, seed):
     x0, y0 = np.floor(uv.min(0) - 30).astype(int)
     x1, y1 = np.ceil(uv.max(0) + 30).astype(int)
     tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
-    tensors = ArrayTree({"roi_0/dt3_smooth": tens.dt3_smooth})
+    tensors = ArrayTree({"roi_0/dt3_smooth": tens.dt3_smooth, "roi_0/segments": tens.segments})
     x0, y0, x1, y1 = tens.box
     rois = pd.DataFrame([{"roi_id": 0, "x0": x0, "y0": y0, "x1": x1, "y1": y1,
                           "blob_ids": json.dumps([0])}])
@@ -283,3 +283,31 @@ def test_point_source_fast_paths_give_the_same_points(catalogue, db):
             np.testing.assert_array_equal(P_sub, P_all[idx])
             np.testing.assert_array_equal(D_sub, D_all[idx])
     assert n_hidden > 1000
+
+
+def test_polish_sharpens_the_pose_and_never_lowers_the_score(catalogue, db):
+    """The sub-pixel polish on the ROI's segments (``polish: winner``) against none, same
+    starts. model_4 case: measured 0.67–0.83 cm → 0.05 cm. model_1 case: this render's
+    emitter is flat white without glare, so its saturation shoulder lies inside the
+    outline and the polish would pull the lamp too small (7.7 cm, φ 0.79 against 0.89):
+    the φ guard (``polish_max_phi_loss`` 0) keeps the D²CO pose."""
+    for (model_id, yaw, tilt, t, seed), n in ((CASES[1], 3), (CASES[0], 2)):
+        T = lamp_pose(yaw, tilt, t)
+        errs = {"none": [], "winner": []}
+        for s in range(n):
+            rng = np.random.default_rng(seed + 10 * s)
+            img, tensors, rois, selection = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+            got = {}
+            for pol in ("none", "winner"):
+                d = refine_detections(img, CAM, selection, tensors, rois, db, catalogue,
+                                      params=dict(PARAMS, polish=pol))["detections"].iloc[0]
+                assert d["model_id"] == model_id
+                got[pol] = d
+                errs[pol].append(np.linalg.norm(pose_from_row(d)[:3, 3] - T[:3, 3]))
+            assert got["winner"]["score"] >= got["none"]["score"] - 1e-12
+            assert json.loads(got["winner"]["scores"])[model_id] == pytest.approx(got["winner"]["score"], abs=1e-6)
+        if model_id == "model_4":
+            assert np.median(errs["winner"]) < 0.5 * np.median(errs["none"]), errs
+            assert np.median(errs["winner"]) < 0.003, errs
+        else:
+            assert np.all(np.array(errs["winner"]) <= np.array(errs["none"]) + 0.005), errs
