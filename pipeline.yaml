@@ -62,6 +62,8 @@ stages:
       opening_kernel: 3         # px, elliptic structuring element of the opening
       thin_max_width_px: 6.0    # px; saturated components this thin (minAreaRect) ...
       thin_min_aspect: 4.0      # ... and this elongated are kept whole by the opening (far grazing lamps); 0 width: off
+      thin_outline_max_width_px: 10.0 # px; blobs this thin (minAreaRect) are outlined at the edge iso-level, not T_U; 0: off
+      thin_outline_grow_px: 6.0       # ... unless that outline strays further than this from every T_U pixel
       merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
       louvre_merge: true        # also merge the cells of a louvre (model_4) whatever their gap (stages/candidates.py: louvre_groups)
       louvre_gap_ratio: 2.0     # ... gap <= this x the cells' facing side
@@ -72,8 +74,12 @@ stages:
       recessed_emitters: true   # fit a recessed emitter's (model_4 reflector, depth from the mesh) lit outline, not its opening ...
       recess_min_cells: 3       # ... on blobs merged from at least this many contours (louvre cells)
       min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
-      border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis; -1: off
+      border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis (with a pose: border_pnp); -1: off
       border_side_ratio: 0.5    # ... if that side is at least this fraction of the polygon's longest side
+      border_complete_max_frac: 0.15  # a corner cut off by the border is completed (apex of its sides) if it adds <= this of the polygon; 0: off
+      border_pnp: true          # frames with a pose: border-cut polygons by the horizontal PnP letting the emitter run on out of view
+      border_pnp_long_cuts: false     # ... also for polygons cut along a long side (else rejected, reason border: window panes, 2x slower)
+      border_min_inside_frac: 0.5     # ... whose hypotheses need this fraction of the emitter inside the image
       subpixel_corners: true    # refine the Algorithm 1 corners: line fit to each side's sub-pixel iso-contour, intersect
       subpixel_level: 0.8       # iso-level between the local background (0) and T_U (1)
       subpixel_band_px: 1.5     # px around a side whose edge points it fits (at most 1/4 of the shortest side)

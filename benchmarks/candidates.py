@@ -41,7 +41,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from shapely.geometry import Polygon  # noqa: E402
+from shapely.geometry import Polygon, box  # noqa: E402
 from shapely.ops import unary_union  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,6 +102,40 @@ def short_side_px(emitter_px) -> float:
     return float(np.min(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)))
 
 
+def miss_cause(cands: pd.DataFrame, polys: dict, gt_poly: np.ndarray, blob_id: int) -> str:
+    """Why a lamp got no kept hypothesis, as one label.
+
+    * ``no_blob``: no blob's polygon overlaps the lamp's emitter (nothing of it passed the
+      threshold and the opening, or it was merged away — then the overlap would count);
+    * ``unmatched:<reason>``: blobs overlap it but none matches (IoU < 0.3: fragment,
+      merged with another bright area, or polygon fit off); ``<reason>`` that of the blob
+      overlapping most (its blob-only reason, or ``hyp`` when it had hypotheses);
+    * a blob-only reason of the matched blob (``area``, ``no_peak``, ``border``, ``hull``);
+    * ``filter:<reasons>``: the matched blob's hypotheses were all rejected; the reasons
+      of its least-rejected hypothesis (fewest failing filters, then smallest reprojection).
+    """
+    if blob_id < 0:
+        G = Polygon(gt_poly).buffer(0)
+        best, over = None, 0.0
+        for b, p in polys.items():
+            P = Polygon(p).buffer(0)
+            a = P.intersection(G).area if P.area > 0 else 0.0
+            if a > over:
+                best, over = b, a
+        if best is None:
+            return "no_blob"
+        g = cands[cands["blob_id"] == best]
+        h = g[g["hyp_id"] >= 0]
+        return "unmatched:" + ("hyp" if len(h) else str(g["reason"].iloc[0]))
+    g = cands[cands["blob_id"] == blob_id]
+    h = g[g["hyp_id"] >= 0]
+    if not len(h):
+        return str(g["reason"].iloc[0])
+    n = h["reason"].str.count(";") + (h["reason"] != "")
+    best = h.assign(_n=n).sort_values(["_n", "reproj_px"]).iloc[0]
+    return "filter:" + str(best["reason"])
+
+
 def lamp_states(d: Path) -> dict:
     """``lamp_id → state`` (healthy, dim, aged = blackened tube ends, flicker) from the synth's record."""
     import yaml
@@ -148,6 +182,9 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
         lamps["frame_id"] = fid
         lamps["state"] = [state_of.get(l, "") for l in lamps["lamp_id"]]
         short = dict(zip(vis["lamp_id"], [short_side_px(e) for e in vis["emitter_px"]]))
+        frame_box = box(-0.5, -0.5, camera.width - 0.5, camera.height - 0.5)
+        inside = dict(zip(vis["lamp_id"], [_covered(emitter_polygon(e), frame_box) for e in vis["emitter_px"]]))
+        lamps["in_image"] = [inside.get(l, np.nan) for l in lamps["lamp_id"]]
         lamps["short_px"] = [short.get(l, np.nan) for l in lamps["lamp_id"]]
         why = []
         for l, b in zip(lamps["lamp_id"], lamps["blob_id"]):
@@ -163,6 +200,9 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
         lamps["why"] = why
         gt_polys = [emitter_polygon(s) for s in vis["emitter_px"]]
         polys = {b: emitter_polygon(g["corners_px"].iloc[0]) for b, g in cands.groupby("blob_id")}
+        gt_of = dict(zip(vis["lamp_id"], gt_polys))
+        lamps["cause"] = [miss_cause(cands, polys, gt_of[l], b) if not k else ""
+                          for l, b, k in zip(lamps["lamp_id"], lamps["blob_id"], lamps["kept"])]
         lamp_area = unary_union([Polygon(g).buffer(0) for g in gt_polys]) if gt_polys else Polygon()
         blobs["any_overlap"] = [_covered(polys[b], lamp_area) >= 0.1 for b in blobs["blob_id"]]
         blobs["frame_id"] = fid
@@ -190,7 +230,8 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
         "ms_per_frame": 1000 * float(np.mean(times)), "ms_p95": 1000 * float(np.percentile(times, 95)),
         "kept_per_frame": float(np.mean(kept_counts)), "kept_max": int(np.max(kept_counts)),
         "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "state", "distance_m", "elevation_deg",
-                                         "visible_fraction", "short_px", "blob_id", "iou", "why"]],
+                                         "visible_fraction", "in_image", "short_px", "blob_id", "iou", "cause",
+                                         "why"]],
         "_lamps": lamps, "_elig": elig, "_unocc": unocc, "_times": times, "_kept": kept_counts,
     }
 
@@ -246,6 +287,20 @@ def main(argv=None) -> int:
           f"recall_model {elig['model_ok'].mean():.4f}; recall_any of eligible lamps with emitter short side "
           f">= 3 px {elig[elig.short_px >= 3]['kept'].mean():.4f} ({int(elig[elig.short_px >= 3]['kept'].sum())}/"
           f"{int((elig.short_px >= 3).sum())})")
+    missed = elig[~elig["kept"]]
+    if len(missed):
+        print(f"pooled causes of the {len(missed)} missed eligible lamp-frames (miss_cause): "
+              + ", ".join(f"{c} {n}" for c, n in missed["cause"].value_counts().items()))
+    by_state = elig.groupby("state")["kept"].agg(["mean", "sum", "size"])
+    print("pooled recall_any by lamp state (flicker: a failing tube, per-frame drops to 5–100 %): "
+          + ", ".join(f"{st or '?'} {r['mean']:.4f} ({int(r['sum'])}/{int(r['size'])})" for st, r in by_state.iterrows()))
+    # the synth's visible_fraction counts rasterised pixels (capped at 1), which over-counts
+    # thin polygons: some "eligible" lamps have a good part of their emitter outside the image
+    out = elig["in_image"] < 0.9
+    if out.any():
+        print(f"pooled: {int(out.sum())} eligible lamp-frames have < 90 % of their ground-truth emitter polygon "
+              f"inside the image ({int((out & ~elig['kept']).sum())} of them missed); recall_any without them "
+              f"{elig[~out]['kept'].mean():.4f} ({int(elig[~out]['kept'].sum())}/{int((~out).sum())})")
     ok = elig["t_err_rel"] < 0.1
     print(f"pooled: eligible lamp-frames with a kept own-model hypothesis within 10 % of the true distance "
           f"{ok.mean():.4f} ({int(ok.sum())}/{len(elig)}); median relative translation error of the best kept "

@@ -95,7 +95,37 @@ def _outer_scores(C: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.nda
     return score, apex
 
 
-def fit_polygon(points: np.ndarray, k: int, variant: str = "combined") -> np.ndarray:
+def extend_cut_edges(C: np.ndarray, is_cut, max_added_frac: float = np.inf, k_min: int = 3) -> np.ndarray:
+    """Replace the hull edges that are not sides of the shape by the apex of their neighbours.
+
+    ``is_cut(a, b) -> bool`` marks an edge ``C_i C_{i+1}`` that is a cut of the shape
+    rather than one of its sides (e.g. it lies on the image border: the shape goes on
+    beyond it). Each such edge is replaced by ``I(C, i)``, the intersection of the lines
+    of its two neighbouring edges — Algorithm 1's outer generator ``G_outer`` — when
+    those lines converge beyond the edge (the cut took off a corner) and the triangle
+    added (``S_outer``) is at most ``max_added_frac`` of the hull's area; otherwise the
+    edge stays (a shape cut along a side cannot be completed from its outline). Stops
+    at ``k_min`` vertices. ``C`` as :func:`convex_hull` returns it; returns a new array.
+    """
+    C = np.asarray(C, float).copy()
+    area0 = abs(signed_area(C))
+    added = 0.0
+    while len(C) > k_min:
+        n = len(C)
+        score, apex = _outer_scores(C)
+        cut = [i for i in range(n) if np.isfinite(score[i]) and added + score[i] <= max_added_frac * area0
+               and is_cut(C[i], C[(i + 1) % n])]
+        if not cut:
+            break
+        i = min(cut, key=lambda j: score[j])
+        added += float(score[i])
+        C[i] = apex[i]                              # G_outer: C_i <- I(C, i)
+        C = np.delete(C, (i + 1) % n, axis=0)       # RemoveElement(C, i+1)
+    return C
+
+
+def fit_polygon(points: np.ndarray, k: int, variant: str = "combined", is_cut=None,
+                max_cut_frac: float = np.inf) -> np.ndarray:
     """Algorithm 1: approximate the points' convex hull by a ``k``-gon.
 
     Parameters
@@ -104,6 +134,12 @@ def fit_polygon(points: np.ndarray, k: int, variant: str = "combined") -> np.nda
     k : number of vertices of the result (≥ 3).
     variant : ``"combined"`` (the paper's choice: both scores per vertex, minimum
         over both), ``"inner"`` (result ⊆ hull) or ``"outer"`` (result ⊇ hull).
+    is_cut, max_cut_frac : optional, not in the paper: hull edges for which
+        ``is_cut(a, b)`` is true (the image border cutting a lamp's corner off) are first
+        replaced by their neighbours' apex (:func:`extend_cut_edges`), then Algorithm 1
+        runs as usual. Why: Algorithm 1 removes the cheapest vertex by area, and the
+        missing corner of a lamp cut by the border is not the cheapest, so its quadrangle
+        was a wrong shape (and the blob was rejected).
 
     Returns
     -------
@@ -117,6 +153,20 @@ def fit_polygon(points: np.ndarray, k: int, variant: str = "combined") -> np.nda
     if k < 3:
         raise ValueError("k must be at least 3")
     C = convex_hull(points)
+    if is_cut is not None and len(C) > k:
+        # Algorithm 1 down to k + (number of cut edges): the visible part of the shape, its
+        # sides plus the cuts (a hull's short edges near a cut are no guide to the sides'
+        # directions); then each cut is replaced by the apex of the sides next to it
+        n_cut = sum(bool(is_cut(C[i], C[(i + 1) % len(C)])) for i in range(len(C)))
+        if n_cut:
+            C = _reduce(C, k + n_cut, variant)
+            C = extend_cut_edges(C, is_cut, max_cut_frac, k)
+    return _reduce(C, k, variant)
+
+
+def _reduce(C: np.ndarray, k: int, variant: str) -> np.ndarray:
+    """Algorithm 1's loop: remove the cheapest vertex (inner / outer score) until ``k`` remain."""
+    C = np.asarray(C, float).copy()
     while len(C) > k:
         n = len(C)
         s_in = _inner_scores(C) if variant != "outer" else np.full(n, np.inf)

@@ -87,8 +87,37 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    (``louvre_max_depth_ratio``). An unsaturated contour joins a chain only through a
    saturated chain member, so the saturated-core rule above still keeps a lit housing
    side out of the lamp's blob.
+   Not in the paper (``thin_outline_max_width_px``, default 10 px; 0 disables): a blob
+   whose minimum-area rectangle is at most that wide gets as its outline the closed
+   iso-contours of the box-filtered frame at the emitter-edge level that the sub-pixel
+   refinement uses (``bg + subpixel_level·(T_U − bg)``, step 5), not its ``T_U``
+   pixels (:func:`thin_blob_outlines`), and its area is theirs. Why: a far lamp at
+   grazing elevation is a band 2–5 px wide whose blurred profile barely reaches
+   saturation, so above ``T_U`` only its crest remains, 1–2 px wide and often broken;
+   its contour area fell under ``min_blob_area_px`` (reason ``area``) or its hull was
+   not the emitter, the PnP ill-posed and the world-tilt filter rejected it. Guards:
+   contours that stay open (the crop grows to 64 px around the blob) or stray more
+   than ``thin_outline_grow_px`` from every ``T_U`` pixel (the level joins a lit
+   housing side or a wall) leave the blob as it was; other blobs wholly inside the
+   contours (pieces of the same crest) join it. Measured with benchmarks/candidates.py,
+   lab + office, seeds 101/202, 640×480 + 800×600 (1498 eligible lamp-frames): recall
+   0.948 → 0.972 with 6 px, distractors rejected 0.995 → 0.996 of 1311, pooled median
+   corner error of eligible unoccluded lamps 0.882 → 0.849 px (lab seed 202 640×480
+   alone: recall 0.924 → 0.985). With all of steps 5–7 below (long cuts on), 6 → 10 px:
+   recall 0.983 → 0.991, distractors 0.996 → 0.996, corner error 0.849 → 0.829 px, demo
+   unchanged (0.996): the acute ends of a band 6–10 px wide fade under ``T_U`` too, so Algorithm 1
+   cut them square and the PnP of the shortened polygon was off (lab seed 202, 800×600,
+   frame 32, model_1 at 6.5 m, 15.7°: 9.3 m and 20° world tilt → 6.40 m, 1.4°).
 5. Algorithm 1 (:func:`lampflow.polyfit.fit_polygon`, combined inner/outer
    scores) with ``k`` = number of emitter corners of each catalogue model.
+   Not in the paper (``border_complete_max_frac``, default 0.15; 0 disables): hull
+   edges along the image border are cuts, not emitter sides; Algorithm 1 first reduces
+   the hull to ``k`` + (number of cuts) vertices, then each cut is replaced by the apex
+   of its neighbouring sides (the outer generator) when they converge beyond it and the
+   triangle added is at most that fraction of the polygon (a lamp ≥ 90 % visible misses
+   ≤ 11 % of its visible area) — a corner the border cut off. Demo seeds 101/202, 150
+   frames, 640×480 + 800×600 (482 eligible lamp-frames), with the thin outline: recall
+   0.950 → 0.971, distractors 229 of 229 rejected before and after.
    Not in the paper (``subpixel_corners``, default on): the polygon's corners are
    refined to sub-pixel (:func:`refine_corners`): each side gets a line fitted
    (``cv2.fitLine``, Huber) to the points of the blob's iso-contour
@@ -153,7 +182,23 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    pose is wrong, and the lamp is whole in neighbouring frames. Measured with
    benchmarks/candidates.py (office, seed 101, 640×480, 40 frames): 475 distractor
    blobs, nearly all windows of the far wall cut by the bottom edge; without the
-   border test 35 % of them were rejected.
+   border test 35 % of them were rejected (before the world-tilt filter, step 8).
+   With a frame pose (``border_pnp``, default on) a polygon with a side along the
+   border (:func:`border_cut_corners`) that the test above lets through (cut across,
+   at an end; with ``border_pnp_long_cuts`` also one cut along its length) is
+   solved instead by the horizontal-emitter PnP in which the corners ending that side
+   only have to lie on their other side's line, at or beyond the border
+   (:func:`solve_horizontal_emitter_pose`, ``cut``): the emitter may run on out of
+   view, which the unconstrained PnP cannot express. A hypothesis of such a blob of
+   which less than ``border_min_inside_frac`` (0.5) lies in the image is rejected
+   (reason ``border_cut``): every model longer than the visible part fits it. With
+   the thin outline (6 px) and the corner completion, lab + office (1498): recall
+   0.975 → 0.983, distractors 0.996 → 0.996 of 1311; demo (482): 0.971 → 0.996, 229 of
+   229 rejected (long cuts included). ``border_pnp_long_cuts`` is off by default: it
+   adds 3 + 4 lamp-frames of recall (lab + office 0.9887 → 0.9907, demo 0.9876 →
+   0.9959, thin width 10 px) but sends every window pane cut by the bottom edge through
+   the LM: office seed 101, 640×480, 20 frames interleaved in one process: 274.7 ms/frame
+   (all of this off) → 420.7 (defaults) → 808.0 (with long cuts), load ≈ 6.
 8. Not in the paper, frames with a camera pose (inputs ``frame_poses``: this
    frame's ``T_W_D``; ``extrinsic``: ``T_D_C``; world z up, DESIGN §2): the paper's
    "tilt from the ceiling plane" can be tested against the world's horizontal,
@@ -225,17 +270,21 @@ corners_px str     JSON list of [u, v] (frame px): the fitted polygon, in the
                    hypothesis' pose projects it;
                    blob-only rows: the polygon for the smallest catalogue k, or
                    the blob's hull when no polygon could be fitted
-blob_area_px float area of the blob's member contours (``cv2.contourArea`` summed), px²
-bbox_x0 … bbox_y1 int  blob bounding box, px, inclusive-exclusive (x1 = x0 + width)
+blob_area_px float area of the blob's member contours (``cv2.contourArea`` summed), px²;
+                   a thin blob (step 4): the area of its edge-level contours
+bbox_x0 … bbox_y1 int  blob bounding box, px, inclusive-exclusive (x1 = x0 + width);
+                   a thin blob: of its edge-level contours
 tx … qw    float   ``T_C_O`` from PnP (m, scalar-last quaternion); NaN for blob-only rows
 distance_m float   |t|, m
 roll_deg   float   see above, degrees
 tilt_deg   float   see above, degrees
 world_tilt_deg float emission direction from world down (step 8), degrees; NaN without a pose
-reproj_px  float   RMS distance between fitted and reprojected corners, px
+reproj_px  float   RMS distance between fitted and reprojected corners, px (a border-cut
+                   blob's rows: with its cut corners' residuals, step 7)
 kept       bool    passed every filter (goes on to the tensor stage)
 reason     str     "" when kept, else ";"-joined failures among: ``behind_camera``,
-                   ``reproj``, ``distance``, ``roll``, ``tilt``, ``world_tilt``; blob-only rows:
+                   ``reproj``, ``distance``, ``roll``, ``tilt``, ``world_tilt``,
+                   ``border_cut`` (a border-cut blob's emitter mostly out of view); blob-only rows:
                    ``area`` (blob smaller than ``min_blob_area_px``), ``no_peak`` (no
                    pixel ≥ max(``T_P``, ``peak_min_level``): no saturated core), ``border``
                    (a side of the fitted polygon lies along the image edge, within
@@ -258,7 +307,8 @@ import pandas as pd
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-from shapely.geometry import MultiPoint
+from shapely.geometry import MultiPoint, Polygon
+from shapely.geometry import box as shapely_box
 
 from lampflow.polyfit import fit_polygon, refine_polygon_sides, signed_area
 from lampflow.transforms import POSE_COLUMNS, poses_from_table
@@ -278,6 +328,8 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "opening_kernel": 3,
     "thin_max_width_px": 6.0,
     "thin_min_aspect": 4.0,
+    "thin_outline_max_width_px": 10.0,
+    "thin_outline_grow_px": 6.0,
     "merge_distance_px": 6,
     "louvre_merge": True,
     "louvre_gap_ratio": 2.0,
@@ -290,6 +342,10 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "min_blob_area_px": 20.0,
     "border_margin_px": 1.5,
     "border_side_ratio": 0.5,
+    "border_complete_max_frac": 0.15,
+    "border_pnp": True,
+    "border_pnp_long_cuts": False,
+    "border_min_inside_frac": 0.5,
     "subpixel_corners": True,
     "subpixel_band_px": 1.5,
     "subpixel_level": 0.8,
@@ -495,24 +551,159 @@ def iso_edge_points(smooth: np.ndarray, level: float, bbox: tuple[int, int, int,
     return pts + (xa, ya), normals
 
 
+def edge_level(smooth: np.ndarray, level: float, bbox, f: float) -> float:
+    """The emitter-edge iso-level of a blob: ``bg + f·(level − bg)``, ``bg`` the median of the
+    pixels below ``level`` in the blob's box ± 4 px (``level`` itself when ``f ≥ 1``)."""
+    if f >= 1.0:
+        return float(level)
+    x0, y0, x1, y1 = bbox
+    crop = smooth[max(y0 - 4, 0):y1 + 4, max(x0 - 4, 0):x1 + 4]
+    below = crop[crop < level]
+    bg = float(np.median(below)) if below.size else float(level)
+    return bg + f * (float(level) - bg)
+
+
 def refine_corners(poly: np.ndarray, smooth: np.ndarray, level: float, bbox, params: dict[str, Any]) -> np.ndarray:
     """Sub-pixel corners of a fitted polygon (:func:`lampflow.polyfit.refine_polygon_sides`
     on the blob's iso-contour at the threshold ``level``); ``poly`` unchanged when off."""
     if not params["subpixel_corners"] or len(poly) < 3:
         return poly
-    f = float(params["subpixel_level"])
-    if f < 1.0:     # a level between the blob's threshold and the local background
-        x0, y0, x1, y1 = bbox
-        crop = smooth[max(y0 - 4, 0):y1 + 4, max(x0 - 4, 0):x1 + 4]
-        below = crop[crop < level]
-        bg = float(np.median(below)) if below.size else level
-        level = bg + f * (level - bg)
+    level = edge_level(smooth, level, bbox, float(params["subpixel_level"]))
     pts, normals = iso_edge_points(smooth, level, bbox)
     short = float(np.min(np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)))
     band = min(float(params["subpixel_band_px"]), 0.25 * short)
     return refine_polygon_sides(poly, pts, normals, band_px=band, end_frac=float(params["subpixel_end_frac"]),
                                 max_shift_px=float(params["subpixel_max_shift_px"]),
                                 max_spread_px=float(params["subpixel_max_spread_px"]))
+
+
+def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray, level: float, f: float,
+                      max_width_px: float, grow_px: float = 6.0, max_pad_px: int = 64) -> list[np.ndarray] | None:
+    """Outline of a thin blob at the emitter-edge iso-level instead of the threshold.
+
+    A far lamp seen at grazing elevation is a band 2–4 px wide; blurred (optics, sensor,
+    the 3×3 box filter) its profile across the band barely reaches saturation, so at
+    ``T_U`` (≈ 242, just under saturation) the binary blob is only the profile's crest,
+    1–2 px wide — often broken into pieces that the opening then removes — whose contour
+    area falls under ``min_blob_area_px`` and whose hull is not the emitter's shape. The
+    emitter's edge is where the sub-pixel refinement looks for it, the iso-level
+    ``bg + f·(T_U − bg)`` (:func:`edge_level`, ``f`` = ``subpixel_level``); the closed
+    iso-contours of ``smooth`` at that level (marching squares by ``contourpy``, as in
+    :func:`iso_edge_points`) that contain the blob's pixels are the band's outline.
+    Measured on lab seed 202, 640×480, frame 11, lamp L024 (model_1, 9.97 m, 10.2°
+    elevation): across the band the ground-truth emitter is 3.1 px tall, the crest
+    above ``T_U`` 1 px, the level-206 contour 3.1 px.
+
+    Applied when the blob's minimum-area rectangle (pixel squares) is at most
+    ``max_width_px`` wide. The crop around the blob grows (×2, up to ``max_pad_px``)
+    until the contours are closed. Returns the contours (frame px, closed), or None
+    — the blob stays as it is — when it is not thin, a contour stays open, or a contour
+    point lies more than ``grow_px`` from every pixel of the (un-opened) binary ``mask``:
+    then the level joins the crest to a dimmer bright area (a lit housing side, a wall)
+    rather than widening it by the blur. Hand-written: OpenCV's contours are pixel-quantised.
+    """
+    import contourpy
+    from matplotlib.path import Path as MplPath
+
+    pts = np.asarray(blob["points"], float)
+    if max_width_px <= 0 or len(pts) < 4:
+        return None
+    (_, _), (a, b), _ = cv2.minAreaRect(pts.astype(np.float32))
+    if min(a, b) > max_width_px:
+        return None
+    lev = edge_level(smooth, level, blob["bbox"], f)
+    centres = pts.reshape(-1, 4, 2).mean(1)     # boundary pixel centres (points are their corners)
+    x0, y0, x1, y1 = blob["bbox"]
+    H, W = smooth.shape[:2]
+    pad = int(math.ceil(grow_px)) + 1
+    while True:
+        xa, ya, xb, yb = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, W), min(y1 + pad, H)
+        z = np.asarray(smooth[ya:yb, xa:xb], np.float64)
+        if z.shape[0] < 2 or z.shape[1] < 2:
+            return None
+        lines = contourpy.contour_generator(z=z, line_type=contourpy.LineType.Separate).lines(float(lev))
+        loops, inside, is_open = [], np.zeros(len(centres), bool), False
+        for ln in lines:
+            ln = np.asarray(ln, float) + (xa, ya)
+            if len(ln) < 4:
+                continue
+            hit = MplPath(ln).contains_points(centres)
+            if not hit.any():
+                continue
+            is_open |= not np.allclose(ln[0], ln[-1])
+            loops.append(ln)
+            inside |= hit
+        whole = xa == 0 and ya == 0 and xb == W and yb == H
+        if not is_open or pad >= max_pad_px or whole:
+            break
+        pad *= 2
+    if is_open or not loops or not inside.all():
+        return None
+    # every contour point within grow_px of a pixel above T_U: the level region is the
+    # crest widened by the blur, not the crest joined to another, dimmer bright area
+    outline = np.concatenate(loops)
+    far = cv2.distanceTransform(np.where(mask[ya:yb, xa:xb] > 0, 0, 1).astype(np.uint8), cv2.DIST_L2, 3)
+    ij = np.clip(np.round(outline - (xa, ya)).astype(int), 0, [xb - xa - 1, yb - ya - 1])
+    if float(far[ij[:, 1], ij[:, 0]].max()) > grow_px:
+        return None
+    return loops
+
+
+def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np.ndarray, level: float,
+                       f: float, max_width_px: float, grow_px: float = 6.0) -> list[dict[str, Any]]:
+    """Blobs with the outline of each thin saturated blob replaced by :func:`thin_blob_outline`'s.
+
+    A replaced blob's ``points`` are its contours' vertices (sub-pixel), ``area`` their
+    area, ``bbox`` their bounding box. Blobs whose pixels lie wholly inside those contours
+    (other pieces of the same broken crest) join it (``n_contours`` adds up) and are
+    dropped from the list; when another blob lies partly inside, the outline is not used.
+    Returns the blobs ordered like :func:`find_blobs`.
+    """
+    from matplotlib.path import Path as MplPath
+
+    if max_width_px <= 0 or not blobs:
+        return blobs
+    out = [dict(b) for b in blobs]
+    gone = [False] * len(out)
+    # boundary pixel centres of the blobs as found (points are their pixel squares' corners)
+    centres = [np.asarray(b["points"], float).reshape(-1, 4, 2).mean(1) for b in blobs]
+    for i, blob in enumerate(out):
+        if gone[i] or not blob["peak"]:
+            continue
+        loops = thin_blob_outline(blob, smooth, mask, level, f, max_width_px, grow_px)
+        if loops is None:
+            continue
+        outline = np.concatenate(loops)
+        lo, hi = np.floor(outline.min(0)), np.ceil(outline.max(0))
+        bbox = (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1)
+        paths = [MplPath(ln) for ln in loops]
+        absorbed, ok = [], True
+        for j, other in enumerate(out):
+            if j == i or gone[j]:
+                continue
+            ox0, oy0, ox1, oy1 = other["bbox"]
+            if ox0 >= bbox[2] or ox1 <= bbox[0] or oy0 >= bbox[3] or oy1 <= bbox[1]:
+                continue
+            c = centres[j]
+            hit = np.zeros(len(c), bool)
+            for pth in paths:
+                hit |= pth.contains_points(c)
+            if hit.all():
+                absorbed.append(j)
+            elif hit.any():
+                ok = False
+                break
+        if not ok:
+            continue
+        for j in absorbed:
+            gone[j] = True
+        out[i] = {**blob, "points": outline, "area": float(sum(abs(signed_area(ln)) for ln in loops)),
+                  "bbox": bbox, "n_contours": blob.get("n_contours", 1) + sum(out[j].get("n_contours", 1)
+                                                                              for j in absorbed),
+                  "peak": True}
+    kept = [b for b, g in zip(out, gone) if not g]
+    kept.sort(key=lambda b: (b["bbox"][1], b["bbox"][0]))
+    return kept
 
 
 def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, align_min: float = 0.75,
@@ -750,6 +941,40 @@ def truncated_by_border(poly_px: np.ndarray, width: int, height: int, margin_px:
     return bool(np.any(on_border & (side >= min_side_ratio * side.max())))
 
 
+def border_cut_corners(poly_px: np.ndarray, width: int, height: int, margin_px: float) -> np.ndarray:
+    """(k,) bool: the polygon's corners that end a side lying along the image border.
+
+    Such a side (both ends within ``margin_px`` of the same image edge, as in
+    :func:`truncated_by_border`) is where the image cuts the blob off, not an emitter
+    side, so its end points are not emitter corners: the emitter goes on beyond them
+    along the neighbouring sides (see :func:`solve_horizontal_emitter_pose`, ``cut``).
+    """
+    p = np.asarray(poly_px, float)
+    q = np.roll(p, -1, axis=0)
+    lo, hi_x, hi_y = -0.5 + margin_px, width - 0.5 - margin_px, height - 0.5 - margin_px
+    on = (((p[:, 0] <= lo) & (q[:, 0] <= lo)) | ((p[:, 1] <= lo) & (q[:, 1] <= lo))
+          | ((p[:, 0] >= hi_x) & (q[:, 0] >= hi_x)) | ((p[:, 1] >= hi_y) & (q[:, 1] >= hi_y)))
+    return on | np.roll(on, 1)          # side i joins corners i and i+1
+
+
+def inside_fraction(T_C_O: np.ndarray, corners_O: np.ndarray, camera) -> float:
+    """Fraction of the emitter's projected area (pinhole, distortion ignored: it is not
+    defined far outside the image) that falls inside the image; 0 when behind the camera.
+
+    A hypothesis of a blob cut by the border (:func:`border_cut_corners`) leaves the
+    emitter's length beyond the border open, so every longer model fits too; the stage
+    keeps it only if ≥ ``border_min_inside_frac`` of it is in view (a lamp the stage must
+    find is ≥ 90 % visible)."""
+    X = np.asarray(corners_O, float) @ T_C_O[:3, :3].T + T_C_O[:3, 3]
+    if np.any(X[:, 2] <= 1e-6):
+        return 0.0
+    uv = X[:, :2] / X[:, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+    P = Polygon(uv).buffer(0)
+    if P.area <= 0:
+        return 0.0
+    return float(P.intersection(shapely_box(-0.5, -0.5, camera.width - 0.5, camera.height - 0.5)).area / P.area)
+
+
 def correspondence_shifts(model, k: int) -> list[int]:
     """Representative cyclic shifts ``s`` (emitter corner j ↔ image corner j+s) of a model.
 
@@ -852,7 +1077,8 @@ def solve_emitter_poses(corners_O: np.ndarray, corners_px: np.ndarray, camera,
 
 
 def solve_horizontal_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray, camera,
-                                  R_W_C: np.ndarray, refine_below_px: float = np.inf
+                                  R_W_C: np.ndarray, refine_below_px: float = np.inf,
+                                  cut: np.ndarray | None = None, margin_px: float = 1.5
                                   ) -> tuple[np.ndarray, float] | None:
     """Pose of an emitter constrained to the world's horizontal plane, facing down.
 
@@ -872,7 +1098,22 @@ def solve_horizontal_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray,
     (a wrong correspondence or a non-lamp shape; saves the refinement's cost).
     Returns ``(T_C_O, RMS reprojection px)``, or None when a ray points below the
     horizon or the fit is degenerate.
+
+    ``cut`` (optional, (k,) bool, :func:`border_cut_corners`): corners where the image
+    border cuts the emitter off. Not in the paper. Such a corner only bounds the visible
+    part: the emitter's corner lies on the line of the polygon's other side through it,
+    at or beyond the border. Its residual is its projection's distance to that line plus
+    how far inside the image (beyond ``margin_px``) it falls — 2 residuals per corner
+    like the others, but zero wherever the emitter runs out of the image along that side.
+    The 4 horizontal-pose unknowns against the ≥ 2 whole corners and the lines keep the
+    fit over-determined (an unconstrained 6-DOF fit of a cut polygon is not). Why: a lamp
+    ≥ 90 % visible whose end leaves the image gave a polygon short of the emitter and a
+    pose off by its cut (demo seed 202, frame 141, model_1 at 1.7 m: reprojection 6 px,
+    world tilt 13.8°, rejected); one cut along its side was rejected outright
+    (:func:`truncated_by_border`).
     """
+    if cut is not None and np.any(cut):
+        return _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, np.asarray(cut, bool), margin_px)
     img = np.ascontiguousarray(corners_px, np.float64).reshape(-1, 1, 2)
     xy = cv2.undistortPoints(img, camera.K, camera.dist).reshape(-1, 2)
     rays = np.column_stack([xy, np.ones(len(xy))]) @ np.asarray(R_W_C, float).T
@@ -934,6 +1175,86 @@ def solve_horizontal_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray,
     T = pose(res.x)
     rms = reprojection_rms(T, corners_O, corners_px, camera)
     return (T, rms) if res.x[3] > 0 and rms <= rms0 else (pose(x0), rms0)
+
+
+def _horizontal_pose(R_C_W: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``T_C_O`` of a horizontal emitter facing down: ``x = (ψ, c_x, c_y, h)``, yaw and the
+    emitter centre relative to the camera in world axes (:func:`solve_horizontal_emitter_pose`)."""
+    cz, sz = math.cos(x[0]), math.sin(x[0])
+    T = np.eye(4)
+    T[:3, :3] = R_C_W @ np.array([[cz, sz, 0.0], [sz, -cz, 0.0], [0.0, 0.0, -1.0]])
+    T[:3, 3] = R_C_W @ np.array([x[1], x[2], x[3]])
+    return T
+
+
+def _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, cut, margin_px):
+    """:func:`solve_horizontal_emitter_pose` of a polygon whose ``cut`` corners end at the image border."""
+    img = np.reshape(np.asarray(corners_px, float), (-1, 2))
+    k = len(img)
+    whole = np.flatnonzero(~cut)
+    if len(whole) < 2:
+        return None
+    # each cut corner: the line of its side towards a whole corner (that side is an emitter side)
+    lines = []
+    for j in np.flatnonzero(cut):
+        nb = [n for n in ((j - 1) % k, (j + 1) % k) if not cut[n]]
+        if nb:
+            d = img[j] - img[nb[0]]
+            L = float(np.hypot(*d))
+            lines.append((j, img[nb[0]], np.array([-d[1], d[0]]) / L if L > 0 else None))
+        else:
+            lines.append((j, None, None))
+    W, H = camera.width, camera.height
+    R_C_W = np.asarray(R_W_C, float).T
+    rvec_CW = cv2.Rodrigues(np.ascontiguousarray(R_C_W))[0]
+    m3 = np.asarray(corners_O, float)
+
+    def fun_jac(x):     # residuals and their analytic Jacobian (projectPoints' d(uv)/d(tvec))
+        cz, sz = math.cos(x[0]), math.sin(x[0])
+        X = m3 @ np.array([[cz, sz, 0.0], [sz, -cz, 0.0], [0.0, 0.0, -1.0]]).T + x[1:4]
+        if np.any(X @ R_C_W[2] <= 1e-6):
+            return np.full(2 * k, 1e3), np.zeros((2 * k, 4))
+        dX = m3 @ np.array([[-sz, cz, 0.0], [cz, sz, 0.0], [0.0, 0.0, 0.0]]).T
+        uv, J = cv2.projectPoints(X.reshape(-1, 1, 3), rvec_CW, np.zeros(3), camera.K, camera.dist)
+        uv = uv.reshape(-1, 2)
+        dP = J[:, 3:6].reshape(-1, 2, 3) @ R_C_W
+        jac = np.concatenate([np.einsum("kab,kb->ka", dP, dX)[..., None], dP], axis=2)   # (k, 2, 4)
+        r, jr = [], []
+        for j in whole:
+            r += list(uv[j] - img[j])
+            jr += [jac[j, 0], jac[j, 1]]
+        for j, a, n in lines:
+            u, v = uv[j]
+            r.append(0.0 if n is None else float((uv[j] - a) @ n))
+            jr.append(np.zeros(4) if n is None else n @ jac[j])
+            terms = [(u + 0.5, 0, 1.0), (W - 0.5 - u, 0, -1.0), (v + 0.5, 1, 1.0), (H - 0.5 - v, 1, -1.0)]
+            dist_in, axis, sgn = min(terms, key=lambda t: t[0])
+            if dist_in - margin_px > 0:
+                r.append(dist_in - margin_px)
+                jr.append(sgn * jac[j, axis])
+            else:
+                r.append(0.0)
+                jr.append(np.zeros(4))
+        return np.asarray(r), np.asarray(jr)
+
+    def res(x):
+        return fun_jac(x)[0]
+
+    # start: the closed form on every corner (the cut ones short of the emitter), as for whole polygons
+    g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C, refine_below_px=-1.0)
+    if g is None:
+        return None
+    T0 = g[0]
+    t_W = R_W_C @ T0[:3, 3]
+    xO_W = R_W_C @ T0[:3, 0]
+    x0 = np.array([math.atan2(xO_W[1], xO_W[0]), t_W[0], t_W[1], t_W[2]])
+    h = max(abs(x0[3]), 0.1)
+    sol = least_squares(res, x0, jac=lambda x: fun_jac(x)[1], method="lm",
+                        x_scale=np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), max_nfev=60)
+    if not sol.x[3] > 0:
+        return None
+    T = _horizontal_pose(R_C_W, sol.x)
+    return T, float(np.sqrt(np.sum(res(sol.x) ** 2) / k))
 
 
 def filter_reasons(distance: float, roll: float, tilt: float, reproj: float, tz: float,
@@ -1165,9 +1486,24 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                        peak if p["require_peak"] else None, float(p["thin_max_width_px"]),
                        float(p["thin_min_aspect"]), float(p["min_blob_area_px"]), louvre)
     H, W = np.shape(frame)[:2]
-    smooth = box_smooth(frame, int(p["box_kernel"])) if p["subpixel_corners"] else None
+    smooth = (box_smooth(frame, int(p["box_kernel"]))
+              if p["subpixel_corners"] or p["thin_outline_max_width_px"] > 0 else None)
+    if p["thin_outline_max_width_px"] > 0:
+        blobs = thin_blob_outlines(blobs, smooth, mask, t_upper - 0.5, float(p["subpixel_level"]),
+                                   float(p["thin_outline_max_width_px"]), float(p["thin_outline_grow_px"]))
     R_W_C = camera_rotation_in_world(frame_poses, extrinsic)
 
+    if p["border_margin_px"] >= 0 and p["border_complete_max_frac"] > 0:
+        lo_b, hx_b, hy_b = -0.5 + p["border_margin_px"], W - 0.5 - p["border_margin_px"], H - 0.5 - p["border_margin_px"]
+
+        def on_border(a, b) -> bool:    # a hull edge along one image edge: the blob goes on beyond it
+            return bool((a[0] <= lo_b and b[0] <= lo_b) or (a[1] <= lo_b and b[1] <= lo_b)
+                        or (a[0] >= hx_b and b[0] >= hx_b) or (a[1] >= hy_b and b[1] >= hy_b))
+        cut_frac = float(p["border_complete_max_frac"])
+    else:
+        on_border, cut_frac = None, 0.0
+
+    cut_pnp = R_W_C is not None and bool(p["border_pnp"]) and p["border_margin_px"] >= 0
     models = list(catalogue.models.values())
     model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
     recess = {m.id: _recess_cached(m) if p["recessed_emitters"] else 0.0 for m in models}
@@ -1197,12 +1533,18 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
         if not blob["peak"]:
             blob_only("no_peak", order_like_emitter(fit_polygon(blob["points"], ks[0])), ks[0])
             continue
-        polys = {k: order_like_emitter(refine_corners(fit_polygon(blob["points"], k), smooth,
+        polys = {k: order_like_emitter(refine_corners(fit_polygon(blob["points"], k, is_cut=on_border,
+                                                                  max_cut_frac=cut_frac), smooth,
                                                       t_upper - 0.5, blob["bbox"], p)) for k in ks}
+        # corners where the image border cuts the blob: with a frame pose, solved by the
+        # horizontal-emitter PnP that lets the emitter run on beyond the border
+        cuts = ({k: border_cut_corners(polys[k], W, H, float(p["border_margin_px"])) for k in polys}
+                if cut_pnp else {})
         if p["border_margin_px"] >= 0 and truncated_by_border(polys[ks[0]], W, H, p["border_margin_px"],
                                                                 float(p["border_side_ratio"])):
-            blob_only("border", polys[ks[0]], len(polys[ks[0]]))
-            continue
+            if not (cut_pnp and p["border_pnp_long_cuts"] and cuts[ks[0]].any()):
+                blob_only("border", polys[ks[0]], len(polys[ks[0]]))
+                continue
         n_before = len(rows)
         p_blob = p
         if p["max_reproj_rel"] > 0:     # reprojection tolerance growing with the polygon's size
@@ -1219,6 +1561,9 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
             # single-contour blob is a flush emitter or a recessed one seen too far away
             # to split, fitted as the opening (it costs ~8 ms per pose, ×4 per blob)
             rec = recess[model.id] if blob.get("n_contours", 1) >= int(p["recess_min_cells"]) else 0.0
+            cut_k = cuts[k] if k in cuts and cuts[k].any() else None
+            if cut_k is not None:
+                rec = 0.0
             for s in model_shifts[model.id]:
                 img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
                 cache_key = (corners_O.tobytes(), rec, s)
@@ -1226,13 +1571,19 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                     # Of the pose solutions of this correspondence keep the one that
                     # passes the filters, else the one closest to the image.
                     best = None
-                    sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
+                    if cut_k is not None:   # cut by the border: the horizontal-emitter fit only
+                        g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
+                                                          cut=np.roll(cut_k, -s),
+                                                          margin_px=float(p["border_margin_px"]))
+                        sols = [g] if g is not None else []
+                    else:
+                        sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
                     if rec > 0:     # the polygon is the lit outline behind the opening: fit that
                         # (not from a pose whose opening is far off: a wrong correspondence or shape)
                         tol = 10.0 * float(p_blob["max_reproj_px"])
                         sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
                                 if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
-                    gravity = R_W_C is not None and p["gravity_pnp"]
+                    gravity = R_W_C is not None and p["gravity_pnp"] and cut_k is None
                     while sols:
                         for T, reproj in sols:
                             if not np.all(np.isfinite(T)):
@@ -1241,6 +1592,9 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                             wtilt = world_tilt_deg(T, R_W_C)
                             reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p_blob, off_axis_deg(T),
                                                      wtilt)
+                            if cut_k is not None and inside_fraction(T, corners_O, camera) \
+                                    < float(p["border_min_inside_frac"]):
+                                reasons.append("border_cut")
                             key = (bool(reasons), reproj)
                             if best is None or key < best[0]:
                                 best = (key, T, reproj, dist, roll, tilt, wtilt, reasons)

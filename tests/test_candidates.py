@@ -618,3 +618,114 @@ def test_louvre_groups_pairs_cells_not_lamps():
     assert louvre_groups(row, [True, True]) == []
     uneven = [rect(40, 50, 48, 80), rect(54, 60, 62, 70)]                  # not aligned / not equal width
     assert louvre_groups(uneven, [True, True]) == []
+
+
+# ------------------------------------------------------------------ thin far lamps, lamps cut by the border
+def render_exposed(polys_px, gain=600.0, blur_px=1.0, shape=(480, 640), seed=0):
+    """Noisy frame (grey 70 ± 8) with over-exposed emitters (``gain`` × coverage, 4×4 supersampled),
+    blurred by ``blur_px`` (optics) before the sensor clips at 255, as the synth's camera does."""
+    s = 4
+    cov = np.zeros((shape[0] * s, shape[1] * s), np.float32)
+    for poly in polys_px:
+        cv2.fillPoly(cov, [np.round((np.asarray(poly) * s + (s - 1) / 2) * 16).astype(np.int32)], 1.0,
+                     cv2.LINE_AA, shift=4)
+    cov = cv2.resize(cov, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    img = np.random.default_rng(seed).normal(70, 8, shape) + gain * cov
+    return np.clip(cv2.GaussianBlur(img, (0, 0), blur_px), 0, 255).astype(np.uint8)
+
+
+def test_thin_far_lamp_is_outlined_at_the_edge_level(catalogue):
+    # model_1 at 9.5 m, 10.5° elevation: a band ~5 px tall whose blurred crest is all that
+    # passes T_U; a near lamp gives the frame its saturation peak, as in a survey
+    model = catalogue["model_1"]
+    T_W_C = camera_pose(5)
+    el, d = np.radians(10.5), 9.5
+    T_C_O, uv = project_lamp(model, T_W_C, lamp_pose(-1.0, d * np.cos(el), d * np.sin(el), yaw_deg=20))
+    _, uv_near = project_lamp(model, T_W_C, lamp_pose(0.3, 2.0, 1.0))
+    frame = render_exposed([uv, uv_near])
+
+    def far_rows(params):
+        df = detect_candidates(frame, CAM, catalogue, {**DEFAULT_PARAMS, **params}, T_W_C)["candidates"]
+        return df[(df["bbox_x0"] < uv[:, 0].max()) & (df["bbox_x1"] > uv[:, 0].min())
+                  & (df["bbox_y1"] > uv[:, 1].min() - 3) & (df["bbox_y0"] < uv[:, 1].max() + 3)]
+
+    before = far_rows({"thin_outline_max_width_px": 0.0})
+    assert len(before) == 1 and before["reason"].iloc[0] == "area"      # the crest alone: < 20 px²
+    rows = far_rows({})
+    assert rows["blob_id"].nunique() == 1 and rows["blob_area_px"].iloc[0] > 100
+    kept = rows[rows["kept"] & (rows["model_id"] == "model_1")]
+    assert len(kept) == 1
+    T = pose_from_row(kept.iloc[0])
+    assert np.linalg.norm(T[:3, 3] - T_C_O[:3, 3]) < 0.08 * np.linalg.norm(T_C_O[:3, 3])
+    corners = np.asarray(json.loads(kept["corners_px"].iloc[0]))
+    assert corner_error_px(corners, uv, [[0, 1, 2, 3], [2, 3, 0, 1]]) < 1.5
+
+
+def test_thin_outline_keeps_to_the_crest():
+    from lampflow.stages.candidates import thin_blob_outline
+    # a horizontal band: Gaussian profile (σ 1.2 px) peaking at 250 over a background of 60
+    yy, xx = np.mgrid[0:60, 0:120].astype(float)
+    band = (xx > 20) & (xx < 100)
+    smooth = 60 + 190 * np.exp(-0.5 * ((yy - 30) / 1.2) ** 2) * band
+    mask = np.where(smooth >= 242, 255, 0).astype(np.uint8)
+    blobs = find_blobs(mask, 1, 6)
+    assert len(blobs) == 1
+    loops = thin_blob_outline(blobs[0], smooth, mask, 241.5, 0.8, 6.0, 6.0)
+    assert loops is not None and len(loops) == 1
+    ys = loops[0][:, 1]
+    # above T_U only row 30 (a 1 px crest); the level ≈ 0.8 of the way up from the background
+    # crosses the profile 1.5–1.8 px apart (1.72 px on the Gaussian, 1.55 px linearly
+    # interpolated between the pixel samples, as marching squares does)
+    assert 1.45 < ys.max() - ys.min() < 1.85
+    assert Polygon(loops[0]).area > 1.4 * blobs[0]["area"]
+    # a dimmer lit area (grey 215, above the level, below T_U) joined to the band: not the crest
+    joined = smooth.copy()
+    joined[31:50, 40:80] = np.maximum(joined[31:50, 40:80], 215)
+    assert thin_blob_outline(blobs[0], joined, mask, 241.5, 0.8, 6.0, 6.0) is None
+    # a wide blob keeps its outline
+    wide = np.where((yy > 10) & (yy < 40) & band, 250.0, 60.0)
+    wmask = np.where(wide >= 242, 255, 0).astype(np.uint8)
+    assert thin_blob_outline(find_blobs(wmask, 1, 6)[0], wide, wmask, 241.5, 0.8, 6.0, 6.0) is None
+
+
+def test_lamp_cut_by_the_border_is_found_with_its_pose(catalogue):
+    from lampflow.stages.candidates import border_cut_corners, solve_horizontal_emitter_pose
+    model = catalogue["model_2"]
+    T_W_C = camera_pose(30)
+    # model_2 at 1.6 m, its end out of the image on the left (≈ 8 % of it)
+    T_C_O, uv = project_lamp(model, T_W_C, lamp_pose(-0.76, 1.3, 0.9, yaw_deg=15))
+    inside = Polygon(uv).intersection(Polygon([(-0.5, -0.5), (639.5, -0.5), (639.5, 479.5), (-0.5, 479.5)]))
+    assert 0.85 < inside.area / Polygon(uv).area < 0.97
+    frame = render([uv])
+    df = detect_candidates(frame, CAM, catalogue, dict(DEFAULT_PARAMS), T_W_C)["candidates"]
+    kept = df[df["kept"] & (df["model_id"] == "model_2")]
+    assert len(kept) == 1
+    T = pose_from_row(kept.iloc[0])
+    assert np.linalg.norm(T[:3, 3] - T_C_O[:3, 3]) < 0.05 * np.linalg.norm(T_C_O[:3, 3])
+    # the emitter as the pose projects it runs on beyond the border (as far off as the pose:
+    # 3.6 % of its 190 px; the same lamp whole in view gets 3.2 %)
+    proj = CAM.project(T, model.emitter_corners)
+    assert corner_error_px(proj, uv, [[0, 1, 2, 3], [2, 3, 0, 1]]) < 5.0 and proj[:, 0].min() < -15
+    # without the border-aware fit the shortened polygon gives a pose 15 % off
+    old = detect_candidates(frame, CAM, catalogue, {**DEFAULT_PARAMS, "border_pnp": False}, T_W_C)["candidates"]
+    for _, r in old[old["kept"] & (old["model_id"] == "model_2")].iterrows():
+        assert np.linalg.norm(pose_from_row(r)[:3, 3] - T_C_O[:3, 3]) > 0.1 * np.linalg.norm(T_C_O[:3, 3])
+    # the longer model_1 fits the visible part too, but would lie mostly out of view: rejected
+    m1 = df[df["model_id"] == "model_1"]
+    assert not m1["kept"].any()
+    fits = m1[m1["reproj_px"] < 1.0]
+    assert len(fits) and (fits["reason"] == "border_cut").all()
+    # the cut corners and the constrained fit on the exact visible polygon
+    vis = np.asarray(inside.exterior.coords)[:-1]
+    poly = fit_polygon_like_stage(vis)
+    cut = border_cut_corners(poly, 640, 480, 1.5)
+    assert cut.sum() == 2
+    sols = [solve_horizontal_emitter_pose(model.emitter_corners, np.roll(poly, -s, axis=0), CAM, T_W_C[:3, :3],
+                                          cut=np.roll(cut, -s)) for s in range(4)]
+    T_best, rms = min(sols, key=lambda g: g[1])
+    assert rms < 0.05 and np.allclose(T_best[:3, 3], T_C_O[:3, 3], atol=1e-3)
+
+
+def fit_polygon_like_stage(points):
+    from lampflow.polyfit import fit_polygon
+    return order_like_emitter(fit_polygon(points, 4))

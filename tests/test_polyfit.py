@@ -101,3 +101,45 @@ def test_circle_as_many_sided_polygon_and_small_hulls():
     assert len(fit_polygon(tri, 4)) == 3      # the hull has fewer vertices than k: returned as is
     with pytest.raises(ValueError):
         fit_polygon(circle, 2)
+
+
+# ------------------------------------------------------------------ cut edges (image border)
+def clipped_rectangle_points(x_cut, angle_deg=20.0):
+    """Dense outline of a rotated 200×40 rectangle clipped to x ≥ x_cut (shapely), its true corners."""
+    from shapely.geometry import box
+    from shapely import affinity
+    rect = affinity.rotate(box(-100, -20, 100, 20), angle_deg, origin=(0, 0))
+    truth = np.asarray(rect.exterior.coords)[:4]
+    vis = rect.intersection(box(x_cut, -500, 500, 500))
+    ring = np.asarray(vis.exterior.coords)
+    pts = np.concatenate([np.linspace(a, b, 40, endpoint=False) for a, b in zip(ring[:-1], ring[1:])])
+    return pts, truth
+
+
+def test_corner_cut_by_the_border_is_completed_by_its_neighbours_apex():
+    x_cut = -90.0                                   # takes one corner off: the visible part is a pentagon
+    pts, truth = clipped_rectangle_points(x_cut)
+
+    def on_cut(a, b):
+        return a[0] <= x_cut + 1e-6 and b[0] <= x_cut + 1e-6
+
+    fitted = fit_polygon(pts, 4, is_cut=on_cut, max_cut_frac=0.15)
+    assert corner_dists(fitted, truth).max() < 0.01           # the hidden corner is the apex of its sides
+    plain = fit_polygon(pts, 4)
+    assert corner_dists(plain, truth).max() > 5.0             # Algorithm 1 alone keeps the cut as a side
+    # the added triangle is bounded: with a 1 % limit the cut stays
+    assert corner_dists(fit_polygon(pts, 4, is_cut=on_cut, max_cut_frac=0.01), truth).max() > 5.0
+
+
+def test_cut_across_the_sides_is_not_completed():
+    from lampflow.polyfit import extend_cut_edges
+    # the border cuts the rectangle's end off: the cut's neighbours are the (parallel) long sides
+    pts, _ = clipped_rectangle_points(-60.0, angle_deg=0.0)
+    hull = convex_hull(pts)
+
+    def on_cut(a, b):
+        return a[0] <= -60 + 1e-6 and b[0] <= -60 + 1e-6
+
+    out = extend_cut_edges(hull, on_cut)
+    assert len(out) == len(hull) and np.allclose(out, hull)    # parallel neighbours: nothing to extend to
+    assert sum(on_cut(out[i], out[(i + 1) % len(out)]) for i in range(len(out))) == 1
