@@ -15,7 +15,9 @@ global and computed once per catalogue, is inside that time), the share of the
 summed stage time per stage (from the cache's metadata records), the speed-up of 2
 workers over 1, and warm/cold. ``--json`` prints the same as one JSON object with
 keys ``fps``, ``fps_1_worker``, ``speedup_2_over_1``, ``warm_over_cold``,
-``stage_share``, ``stage_ms_per_frame``, ``peak_rss_mb`` and the raw seconds.
+``stage_share``, ``stage_ms_per_frame``, ``peak_rss_mb``, the raw seconds and the CPU
+seconds of each cold run (``cpu_*``, ``cores_busy_*``: on a shared machine the speed-up is
+bounded by the CPU other processes leave, so read it with the load averages printed).
 The reports stage is part of the DAG and so of the time.
 """
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import time
@@ -57,11 +60,19 @@ def cold_run(survey_path: Path, cache_dir: Path, scheduler: str, workers: int) -
     return timed_run(survey_path, cache_dir, scheduler, workers)
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children that have ended (the
+    worker processes of the processes scheduler end with each run)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def timed_run(survey_path: Path, cache_dir: Path, scheduler: str, workers: int) -> tuple[float, dict]:
     survey = load_survey(survey_path, load_pipeline(PIPELINE))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     plan = build_plan(PIPELINE, survey, cache_dir)
     summary = execute(plan, scheduler=scheduler, workers=workers, progress=False)
+    summary["cpu_s"] = _cpu_s() - c0
     return time.perf_counter() - t0, summary
 
 
@@ -87,6 +98,7 @@ def main() -> None:
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     survey = ensure_survey(args.work, args.frames, args.seed, size)
+    load0 = os.getloadavg()[0]
 
     t1, s1 = cold_run(survey, args.work / "cache_1", args.scheduler, 1)
     t2, s2 = cold_run(survey, args.work / "cache_2", args.scheduler, 2)
@@ -99,6 +111,14 @@ def main() -> None:
         "fps": round(n / t2, 3), "fps_1_worker": round(n / t1, 3),
         "speedup_2_over_1": round(t1 / t2, 3), "warm_over_cold": round(tw / t2, 5),
         "cold_1_worker_s": round(t1, 2), "cold_2_workers_s": round(t2, 2), "warm_s": round(tw, 3),
+        # CPU seconds of the run (all processes and threads) and CPU / wall: the cores a run
+        # kept busy. On a shared machine the wall-time speed-up is bounded by the CPU the
+        # other processes leave; cpu_per_frame shows whether 2 workers cost more CPU per frame
+        "cpu_1_worker_s": round(s1["cpu_s"], 1), "cpu_2_workers_s": round(s2["cpu_s"], 1),
+        "cores_busy_1_worker": round(s1["cpu_s"] / t1, 2), "cores_busy_2_workers": round(s2["cpu_s"] / t2, 2),
+        "cpu_ms_per_frame_1_worker": round(s1["cpu_s"] / n * 1e3, 1),
+        "cpu_ms_per_frame_2_workers": round(s2["cpu_s"] / n * 1e3, 1),
+        "load_avg_1min_start": load0,
         "entries": s2["computed"], "warm_computed": sw["computed"],
         "stage_share": {k: round(r["seconds"] / total, 4) for k, r in rec.items()},
         "stage_ms_per_frame": {k: round(r["seconds"] / n * 1e3, 2) for k, r in rec.items()},
@@ -109,8 +129,10 @@ def main() -> None:
         return
     print(f"end to end: lab scene, {n} frames {size[0]}×{size[1]}, scheduler {args.scheduler} "
           f"(1-min load average at the end {result['load_avg_1min']:.2f})")
-    print(f"  cold, 1 worker     {t1:9.1f} s   {n / t1:6.2f} frames/s")
-    print(f"  cold, 2 workers    {t2:9.1f} s   {n / t2:6.2f} frames/s   speed-up {t1 / t2:.2f}×")
+    print(f"  cold, 1 worker     {t1:9.1f} s   {n / t1:6.2f} frames/s   CPU {s1['cpu_s']:7.1f} s "
+          f"({s1['cpu_s'] / t1:.2f} cores busy)")
+    print(f"  cold, 2 workers    {t2:9.1f} s   {n / t2:6.2f} frames/s   CPU {s2['cpu_s']:7.1f} s "
+          f"({s2['cpu_s'] / t2:.2f} cores busy)   speed-up {t1 / t2:.2f}×")
     print(f"  warm rerun         {tw:9.3f} s   warm/cold {tw / t2:.4f}  ({sw['computed']} entries computed)")
     print("  stage           share   ms/frame   peak RSS")
     for k, r in sorted(rec.items(), key=lambda kv: -kv[1]["seconds"]):

@@ -31,6 +31,7 @@ import os
 import secrets
 import shutil
 import socket
+import threading
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -263,8 +264,64 @@ def output_path(d: Path, name: str, fmt: str) -> Path:
     return d / (name if fmt == "files" else f"{name}.{fmt}")
 
 
-def write_zarr(path: Path, tree: ArrayTree, group: str = "") -> None:
-    """ArrayTree → zarr v3 group (zstd-compressed; one chunk per array up to 64 MiB).
+# --- zarr: codec and the writes' thread pool ---------------------------------------------
+
+#: the codec of every zarr array the cache writes. Measured on 16 frames of the demo's
+#: tensors (21.7 MB/frame in memory: dt3 float16, dt3_smooth float32), write + read, one
+#: codec thread, CPU ms / MB per frame (benchmarks/tensor_codecs.py --cache <demo cache>
+#: --frames 16 --rounds 5, median, load ~4.4): none 66 / 21.7, zstd-1 93 / 3.37, zstd--1
+#: 88 / 4.00, zstd-2 105 / 3.07, zstd-3 115 / 2.84, blosc-lz4-5-shuffle 103 / 6.94. zstd-1:
+#: 19 % less CPU than zstd-3 (wall 132 vs 172 ms) for 19 % more bytes; "none" saves 27 ms
+#: more but writes 6.4x the bytes (13 GB for 600 frames without drop_after_use).
+ZARR_CODEC = "zstd-1"
+_IO_THREADS = [0]          # 0: asyncio's default pool size
+_LOOPS = threading.local()
+
+
+def zarr_codec(spec: str = ""):
+    """A zarr v3 bytes-to-bytes codec from ``spec``: ``none``, ``zstd-L``, ``blosc-CNAME-L-SHUFFLE``
+    (CNAME lz4 | zstd | blosclz, SHUFFLE shuffle | bitshuffle | noshuffle). Default
+    $LAMPFLOW_ZARR_CODEC, else :data:`ZARR_CODEC`. The codec is recorded in each array's
+    metadata: entries written with any codec read back alike (it is not part of the keys)."""
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    spec = spec or os.environ.get("LAMPFLOW_ZARR_CODEC") or ZARR_CODEC
+    name, _, rest = spec.partition("-")
+    parts = rest.split("-")
+    if spec == "none":
+        return None
+    if name == "zstd" and rest.lstrip("-").isdigit():       # zstd--1: zstd's fast level -1
+        return ZstdCodec(level=int(rest))
+    if name == "blosc" and len(parts) == 3:
+        return BloscCodec(cname=parts[0], clevel=int(parts[1]), shuffle=parts[2])
+    raise ValueError(f"zarr codec {spec!r}: expected none | zstd-LEVEL | blosc-CNAME-LEVEL-SHUFFLE")
+
+
+def set_io_threads(n: int) -> None:
+    """Threads of the pool that compresses and writes zarr chunks in :func:`write_zarr`
+    (a pool per calling thread; 0: asyncio's default size)."""
+    _IO_THREADS[0] = max(0, int(n))
+
+
+def _run_async(coro):
+    """Run ``coro`` on this thread's own event loop, kept between calls: ``asyncio.run`` made a
+    loop and a fresh pool of codec threads per call, i.e. per frame group of a batch."""
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    loop = getattr(_LOOPS, "loop", None)
+    if loop is None or loop.is_closed() or _LOOPS.size != _IO_THREADS[0]:
+        if loop is not None:
+            loop.close()
+        loop = asyncio.new_event_loop()
+        loop.set_default_executor(ThreadPoolExecutor(max_workers=_IO_THREADS[0] or None,
+                                                     thread_name_prefix="lampflow-zarr"))
+        _LOOPS.loop, _LOOPS.size = loop, _IO_THREADS[0]
+    return loop.run_until_complete(coro)
+
+
+def write_zarr(path: Path, tree: ArrayTree, group: str = "", codec: str = "") -> None:
+    """ArrayTree → zarr v3 group (:data:`ZARR_CODEC`-compressed; one chunk per array up to 64 MiB).
 
     With ``group`` the tree is written under that path of an existing zarr group at
     ``path`` (created by an earlier call) — per-frame stages append one frame's group at a
@@ -272,18 +329,15 @@ def write_zarr(path: Path, tree: ArrayTree, group: str = "") -> None:
 
     Arrays are created concurrently through zarr's async API: per-array metadata
     I/O dominates for the many small arrays of per-frame batches (measured 2×
-    faster than sequential creation for 32 small arrays).
+    faster than sequential creation for 32 small arrays). ``codec``: see :func:`zarr_codec`.
     """
-    import asyncio
-
-    asyncio.run(_write_zarr_async(path, tree, group.strip("/")))
+    _run_async(_write_zarr_async(path, tree, group.strip("/"), zarr_codec(codec)))
 
 
-async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "") -> None:
+async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "", compressor=None) -> None:
     import asyncio
 
     import zarr.api.asynchronous as za
-    from zarr.codecs import ZstdCodec
     from zarr.storage import LocalStore
 
     store = LocalStore(str(path))
@@ -309,7 +363,7 @@ async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "") -> No
         chunk0 = max(1, min(arr.shape[0] if arr.ndim else 1, (64 << 20) // row_bytes))
         chunks = ((max(1, chunk0),) + tuple(max(1, d) for d in arr.shape[1:])) if arr.ndim else ()
         a = await za.create_array(store=store, name=at(k), shape=arr.shape, dtype=arr.dtype, chunks=chunks if arr.ndim else "auto",
-                                  compressors=ZstdCodec(level=3), fill_value=0,
+                                  compressors=compressor, fill_value=0,
                                   # no all-equal-to-fill test of every chunk before writing it
                                   # (measured: a quarter of the write time of a tensors frame)
                                   config={"write_empty_chunks": True})

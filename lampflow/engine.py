@@ -271,6 +271,107 @@ def _load_source(pipeline: Pipeline, name: str, path: str):
 
 
 # ------------------------------------------------------------------------------------
+# intra-task threads: a run's threads = the machine's cores
+
+#: environment read by the libraries at import (a spawned worker imports them after it starts)
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS")
+TASK_THREADS_ENV = "LAMPFLOW_TASK_THREADS"
+_THREAD_CAP: list[int | None] = [None]
+
+
+def machine_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):   # not Linux
+        return os.cpu_count() or 1
+
+
+def task_threads(workers: int) -> int:
+    """Threads one task may use when ``workers`` tasks run at once: cores // workers (>= 1)."""
+    return max(1, machine_cores() // max(1, int(workers)))
+
+
+def worker_environ(threads: int) -> dict[str, str]:
+    """Environment of a worker process whose tasks may use ``threads`` threads: the BLAS /
+    OpenMP / numba pools are sized from it when those libraries are first imported (and
+    glibc's mmap threshold, see :func:`tune_malloc`)."""
+    env = {k: str(threads) for k in THREAD_ENV}
+    env[TASK_THREADS_ENV] = str(threads)
+    if mmap_threshold():
+        env["MALLOC_MMAP_THRESHOLD_"] = str(mmap_threshold())   # tune_malloc from the process's start
+    return env
+
+
+@contextlib.contextmanager
+def _environ(values: dict[str, str]):
+    """Set ``values`` in os.environ (inherited by processes started inside), then restore."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_task_threads(workers: int) -> int:
+    """Threads per task of a run with ``workers`` concurrent tasks: $LAMPFLOW_TASK_THREADS when
+    the user set it (0: no cap, the libraries' own defaults), else cores // workers."""
+    env = os.environ.get(TASK_THREADS_ENV)
+    return max(0, int(env)) if env not in (None, "") else task_threads(workers)
+
+
+def cap_task_threads(threads: int | None = None) -> int:
+    """Cap the threads this process's tasks use (OpenCV, zarr's codec pool, blosc; BLAS and
+    numba through :func:`worker_environ` at process start). ``threads``: default
+    $LAMPFLOW_TASK_THREADS (0: leave the libraries' defaults), else cores // the dask
+    worker's threads, else all cores. Measured: one worker used > 1 core (zarr codec threads,
+    ROI threads), so 2 workers on 2 cores were only 1.33x one (benchmarks/end_to_end.py)."""
+    if threads is None:
+        env = os.environ.get(TASK_THREADS_ENV)
+        threads = int(env) if env not in (None, "") else (_dask_worker_threads() or machine_cores())
+    threads = max(0, int(threads))
+    if threads == 0 or _THREAD_CAP[0] == threads:
+        return threads
+    _THREAD_CAP[0] = threads
+    with contextlib.suppress(ImportError):
+        import cv2
+        cv2.setNumThreads(threads)
+    with contextlib.suppress(ImportError):
+        import zarr
+        zarr.config.set({"threading.max_workers": threads})   # the pool of zarr's synchronous API (reads)
+    with contextlib.suppress(ImportError):
+        import numcodecs.blosc
+        numcodecs.blosc.set_nthreads(threads)
+    from . import cache as _cache
+    _cache.set_io_threads(threads)                          # the pool of our zarr writes
+    return threads
+
+
+def _dask_worker_threads() -> int | None:
+    """In a worker of a dask cluster started by others (dask worker --nthreads N): cores // N."""
+    if "distributed" not in sys.modules:
+        return None
+    try:
+        from distributed import get_worker
+        return task_threads(get_worker().state.nthreads)
+    except (ValueError, AttributeError):   # not in a worker
+        return None
+
+
+def _init_worker(threads: int) -> None:
+    """ProcessPoolExecutor initializer: the caps before the worker's first task."""
+    if threads:
+        os.environ.update(worker_environ(threads))
+    cap_task_threads(threads)
+    tune_malloc()
+
+
+# ------------------------------------------------------------------------------------
 # running one task
 
 class _PeakRSS:
@@ -418,11 +519,8 @@ def run_task(ctx: Context, task: Task) -> str:
     cache = Cache(ctx.cache_root)
     if cache.has(task.stage, task.key):
         return task.key
-    try:
-        import cv2
-        cv2.setNumThreads(1)
-    except Exception:  # noqa: BLE001 - OpenCV missing is reported where it is used
-        pass
+    cap_task_threads()          # once per process; $LAMPFLOW_TASK_THREADS, set by execute / the worker set-up
+    tune_malloc()
     with cache.compute_lock(task.key):
         if cache.has(task.stage, task.key):
             return task.key
@@ -447,7 +545,67 @@ def run_task(ctx: Context, task: Task) -> str:
                     "versions": _versions(), **extra}
             cache.commit(d, task.stage, task.key, meta)
     _drop_used_inputs(ctx, task, cache)
+    release_memory()
     return task.key
+
+
+# --- glibc malloc: a worker's memory bounded over a long survey ---------------------
+#
+# Measured (demo survey 2,000 frames, its first 12 batches of 32 frames run task by task
+# in one process, RSS / glibc mallinfo2 after each batch, /tmp/s4d/probe.py): the bytes
+# malloc had in use stayed at 179 MB from the first batch on, but the free bytes kept in
+# glibc's arenas grew 191 -> 577 MB and the RSS 789 -> 1200 MB. glibc's mmap threshold is
+# dynamic: once a large block (a frame's tensors, MBs) is freed, blocks up to that size
+# (<= 32 MiB) come from the arenas, whose freed space fragments and stays resident;
+# malloc_trim alone gave it back only in part (RSS 913 MB after 8 batches). A fixed
+# threshold (blocks above it mmapped, unmapped when freed) plus malloc_trim between tasks:
+#   1 MiB: RSS 672 -> 714 MB over the 12 batches; 8 MiB: 640 -> 670 MB, flat from the 5th.
+# The price is page faults of the mmapped blocks: CPU of 4 batches (4 probes at once)
+# glibc's default 46.2 s (RSS 960 MB), 1 MiB 51.9 s, 4 MiB 50.4 s, 8 MiB 48.9 s (RSS 668 MB);
+# of 12 batches (2 probes at once) default 123.8 s (RSS 687 -> 929 MB), 8 MiB 135.8 s
+# (+10 %; RSS 660 -> 694 MB). Either way the RSS reaches a plateau; the fixed threshold
+# makes it ~235 MB lower per worker and flat from the first batches, for 6-10 % CPU.
+# $LAMPFLOW_MMAP_THRESHOLD sets it (bytes; 0 keeps glibc's dynamic threshold).
+MMAP_THRESHOLD_BYTES = 8 << 20
+_M_MMAP_THRESHOLD = -3          # glibc malloc.h
+_MALLOC_TUNED = [False]
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim, libc.mallopt      # glibc only (not musl, macOS)
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+def mmap_threshold() -> int:
+    """Bytes: $LAMPFLOW_MMAP_THRESHOLD, else :data:`MMAP_THRESHOLD_BYTES`; 0: glibc's dynamic default."""
+    env = os.environ.get("LAMPFLOW_MMAP_THRESHOLD")
+    return max(0, int(env)) if env not in (None, "") else MMAP_THRESHOLD_BYTES
+
+
+def tune_malloc() -> bool:
+    """Fix glibc's mmap threshold at :func:`mmap_threshold` (once per process). False where
+    malloc is not glibc's or the threshold is 0."""
+    libc = _libc()
+    if libc is None or not mmap_threshold():
+        return False
+    if not _MALLOC_TUNED[0]:
+        _MALLOC_TUNED[0] = bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold()))
+    return _MALLOC_TUNED[0]
+
+
+def release_memory() -> None:
+    """Give the free pages of glibc's arenas back to the OS (``malloc_trim``), between tasks,
+    when nothing of the finished task is alive any more."""
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
 
 def _drop_used_inputs(ctx: Context, task: Task, cache: Cache) -> None:
@@ -736,6 +894,8 @@ def _check_workers_see(client, plan: Plan, plan_file: Path | None) -> None:
 def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: Plan | None = None,
                plan_file: Path | None = None) -> None:
     keys = list(graph)
+    # total threads of the run = cores: each of the `workers` concurrent tasks gets cores // workers
+    threads = run_task_threads(1 if scheduler == "sync" else workers)
     if scheduler in ("sync", "threads", "processes"):
         import dask
         from dask.callbacks import Callback
@@ -749,24 +909,29 @@ def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: P
         if scheduler == "processes":
             import multiprocessing
             kwargs["pool"] = None
-            with _Cb(), dask.config.set({"multiprocessing.context": "spawn"}):
+            with _Cb(), dask.config.set({"multiprocessing.context": "spawn"}), _environ(worker_environ(threads) if threads else {}):
                 import concurrent.futures
+                # spawned workers inherit the environment (BLAS/numba pools sized at import),
+                # the initializer caps the rest before their first task
                 with concurrent.futures.ProcessPoolExecutor(
-                        max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                        max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                        initializer=_init_worker, initargs=(threads,)) as pool:
                     kwargs["pool"] = pool
                     # chunksize 1: dask's default (6) hands up to 6 ready tasks to one process as
                     # one chunk, so a graph of few, long batch tasks ran on one worker (measured:
                     # benchmarks/end_to_end.py, 2 workers 0.86x one before this)
                     get(graph, keys, chunksize=1, **kwargs)
             return
-        with _Cb():
+        with _Cb(), _environ({TASK_THREADS_ENV: str(threads)}):
+            cap_task_threads(threads)
             get(graph, keys, **kwargs)
         return
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               env=worker_environ(threads) if threads else {})
         client = Client(cluster)
     else:
         client = Client(scheduler, timeout="30s")

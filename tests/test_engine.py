@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from conftest import TOY_PIPELINE, make_tiny_survey
@@ -327,3 +328,87 @@ def test_drop_after_use_drops_each_output_once_its_readers_committed(tmp_path):
     again = run_ids(s.parent / "cache")
     assert {st for st, _ in again if again[(st, _)] != first.get((st, _))} == {"ballast", "reader"}
     assert all(cache.dropped_outputs("ballast", k) == {"arrays"} for _, k, _ in cache.entries("ballast"))
+
+
+def test_worker_threads_are_capped_to_cores_over_workers(tmp_path):
+    """A run's threads = the machine's cores: each worker process's tasks get cores // workers
+    (OpenCV, zarr's codec pools; BLAS / numba through the environment the worker starts with)."""
+    from lampflow.cache import read_output
+    from lampflow.engine import machine_cores
+
+    pipeline = TOY_PIPELINE.with_name("pipeline_threads.yaml")
+    cores = machine_cores()
+    for workers in (1, 2):
+        s = make_tiny_survey(tmp_path / f"w{workers}", n_frames=16, extra="params: {threads: {sleep_s: 0.05}}\n")
+        lampflow("run", s, "--scheduler", "processes", "--workers", str(workers), pipeline=pipeline, timeout=240)
+        seen = pd.concat([read_output(d, "threads", "parquet") for _, _, d in Cache(s.parent / "cache").entries("threads")])
+        want = max(1, cores // workers)
+        assert len(seen) == 16
+        for col in ("cv2", "zarr", "io", "numba", "openblas_env"):
+            assert set(seen[col]) == {want}, (workers, col, seen[col].tolist())
+
+
+def test_tuned_malloc_returns_freed_frame_arrays_to_the_os(tmp_path):
+    """Frame-sized arrays allocated and freed by worker threads, a few results kept: with the
+    engine's malloc tuning the RSS goes back to where it was; with glibc's dynamic mmap
+    threshold it kept ~40-70 MB even after malloc_trim (measured on this machine)."""
+    from lampflow.engine import _libc
+
+    if _libc() is None:
+        pytest.skip("malloc is not glibc's")
+    script = tmp_path / "frag.py"
+    script.write_text(
+        "import sys, numpy as np, psutil\n"
+        "from concurrent.futures import ThreadPoolExecutor\n"
+        "from lampflow.engine import tune_malloc, release_memory\n"
+        "assert tune_malloc()\n"
+        "pr = psutil.Process()\n"
+        "big = np.ones(32 << 17); del big   # a freed 32 MiB block: glibc's dynamic threshold would rise\n"
+        "base = pr.memory_info().rss\n"
+        "def roi(i):\n"
+        "    r = np.random.default_rng(i)\n"
+        "    tmp = [np.ones(int(r.integers(1 << 17, 12 << 17))) for _ in range(3)]   # 1-12 MiB temporaries\n"
+        "    return np.ones(int(r.integers(1000, 50000)))                          # a result kept\n"
+        "keep = []\n"
+        "for i in range(30):\n"
+        "    with ThreadPoolExecutor(2) as pool:\n"
+        "        keep.append(list(pool.map(roi, range(4 * i, 4 * i + 4))))\n"
+        "    keep = keep[-3:]\n"
+        "release_memory()\n"
+        "print((pr.memory_info().rss - base) / 2**20)\n")
+    res = subprocess.run([PY, str(script)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert float(res.stdout) < 20.0, res.stdout
+
+
+def test_zarr_writes_reuse_one_codec_pool_and_round_trip_every_codec(tmp_path, monkeypatch):
+    """write_zarr runs on a per-thread event loop kept between calls (asyncio.run made a loop
+    and a new thread pool per frame group) and every codec spec round-trips."""
+    import threading
+
+    import numpy as np
+
+    from lampflow.artifacts import ArrayTree
+    from lampflow.cache import ZARR_CODEC, read_zarr, write_zarr, zarr_codec
+
+    rng = np.random.default_rng(1)
+    tree = ArrayTree({"roi_0/dt3": rng.random((6, 20, 30)).astype(np.float16),
+                      "roi_0/dt3_smooth": rng.random((6, 20, 30)).astype(np.float32),
+                      "roi_0/segments": np.zeros((0, 4), np.float32)}, attrs={"roi_0": {"box": [1, 2, 3, 4]}})
+    for codec in ("none", "zstd-1", "zstd--1", "blosc-lz4-5-shuffle", ZARR_CODEC):
+        store = tmp_path / f"{codec}.zarr"
+        write_zarr(store, ArrayTree(), codec=codec)
+        started = []
+        start = threading.Thread.start
+        monkeypatch.setattr(threading.Thread, "start", lambda self: (started.append(self), start(self))[1])
+        for f in range(12):
+            write_zarr(store, tree, group=f"frame_{f}", codec=codec)
+        monkeypatch.setattr(threading.Thread, "start", start)
+        assert len(started) < 12, (codec, len(started))          # not a new pool per call
+        for f in (0, 11):
+            back = read_zarr(store, f"frame_{f}")
+            assert back.attrs["roi_0"] == {"box": [1, 2, 3, 4]}
+            for k in tree:
+                assert back[k].dtype == tree[k].dtype and np.array_equal(back[k], tree[k]), (codec, k)
+    with pytest.raises(ValueError):
+        zarr_codec("gzip-9")
