@@ -119,7 +119,7 @@ stages:
       roi_margin_px: 16         # px around the projected templates (>= selection.search_radius_px + DT reach)
       view_neighbours: 4        # template views nearest the PnP line of sight that bound the ROI
       merge_rois: auto          # auto: merge overlapping ROIs when the union has no more pixels | never | always
-      parallel_rois: 2          # threads over the ROIs of a frame (paper's PAR); results identical
+      parallel_rois: 2          # threads over the ROIs of a frame (paper's PAR); at most the task's thread budget (cores // workers); results identical
       store_smooth: float32     # stored dt3_smooth dtype: float32 = refinement's input bit-exact; float16 = 0.7 MB/frame less
                                 # (DT3 is stored float16, IDT3 not at all: roi_tensors integrates; stages/tensors.py)
     code: [stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]

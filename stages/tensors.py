@@ -21,7 +21,8 @@ Overlapping ROIs of one frame are merged into their bounding box when that box h
 no more pixels than the two ROIs computed separately (``merge_rois: auto``; ``never``
 / ``always`` for measurement) — the tensor time is proportional to the pixels, so
 this rule never costs more pixels than keeping both. ROIs are computed in a thread
-pool of ``parallel_rois`` workers (the paper's PAR column); each ROI is independent
+pool of ``parallel_rois`` workers (the paper's PAR column; at most the task's thread
+budget, OpenCV's thread count as the engine caps it); each ROI is independent
 and deterministic, so the results do not depend on the number of workers.
 
 Orientation convention: edge DIRECTION angle, bin = floor(θ·N/π), see
@@ -72,6 +73,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -317,7 +319,11 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     """
     p = {**DEFAULT_PARAMS, **(params or {})}
     rois, dropped = plan_rois(camera, candidates, templates, p)
-    results = build_roi_tensors(frame, [r["box"] for r in rois], p, int(p["parallel_rois"]), stored=True)
+    # no more ROI threads than this task's thread budget: the engine caps OpenCV's pool to
+    # cores // concurrent tasks (lampflow.engine.cap_task_threads), so with 2 workers on 2
+    # cores each frame runs its ROIs serially instead of 4 threads contending for 2 cores
+    workers = min(int(p["parallel_rois"]), max(1, cv2.getNumThreads()))
+    results = build_roi_tensors(frame, [r["box"] for r in rois], p, workers, stored=True)
     tree = ArrayTree()
     tree.attrs[""] = to_jsonable({"n_bins": int(p["n_bins"]), "truncate_px": float(p["truncate_px"]),
                                   "penalty_px_per_bin": float(p["penalty_px_per_bin"]),
