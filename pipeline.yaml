@@ -156,6 +156,8 @@ stages:
       rois: tensors.rois
       templates: templates.db
       catalogue: source.catalogue
+      frame_poses: source.frame_poses   # this frame's T_W_D: level-mounting (gravity) prior on the lamp's world tilt
+      extrinsic: source.extrinsic
     outputs:
       detections: parquet
     params:
@@ -193,6 +195,11 @@ stages:
       polish_shoulder_drop: 6.0 # grey levels below the plateau that mark the shoulder (3, 12: worse)
       polish_glare_level: 240.0 # segments whose brighter side (1.5 px off) is >= this are glare edges, not matched; 0: off
       polish_lsd_offset_px: 0.125   # added to LSD coordinates (OpenCV LSD at scale 0.8: -0.125 px, lampflow/chamfer.py)
+      tilt_sigma_deg: 0.5       # deg, sigma of the level-mounting prior in D2CO (lamp z axis vs world up, via the frame pose; 0 = off; no pose: off)
+      polish_tilt_sigma_deg: 0.5    # deg, the same prior in the polish. Same cached inputs (/tmp/s4e/rerun.py), sigma 0 -> 0.5: demo pose <=5 m 3.74 -> 3.48 cm, 1.47 -> 0.99 deg; lab s303 7.60 -> 6.87 cm, 5.92 -> 2.08 deg, ids 240/263 -> 251/267; 0.25/0.1: lab better, demo loses 10/39 matched sightings (L004 -> model_3)
+      emitter_iou_power: 2.0    # identification score x (IoU of the projected emitter with the blob's saturated region)^this; 0 = off (stages/refinement.py emitter_overlap). With sigma 0.5: 0 -> 2 demo ids 270/277 -> 272/277 (<=10 m, >=10 deg 260/264 -> 262/264), lab 251/267 -> 260/268; 1: lab 257/268
+      emitter_level: 230.0      # grey level of that saturated region
+      emitter_min_iou: 0.3      # no emitter term when no model's IoU reaches this (the lit region is not one emitter); surveys: best IoU >= 0.75 always
       max_depth_change: 0.0     # >0: a model whose refined |t| left its start's by more than this fraction scores phi 0. 0.25: ids within 10 m/>=10 deg demo 257/260 -> 259/260, lab s303 240/263 -> 244/266, but demo all-elevation 264/274 -> 261/274 (model_1 at 9.7 deg, whose area-scaled start is wrong, rejected): off
     code: [stages/refinement.py, lampflow/d2co.py, lampflow/templatedb.py, lampflow/transforms.py]
 

@@ -9,7 +9,9 @@ for *every* catalogue model (so all models are refined and the scores alone iden
 lamp), the ROI tensor is built with lampflow.chamfer over the projected bounding box of
 all models with the ``tensors`` stage's parameters; then ``refine_detections`` runs
 exactly as in the pipeline (with the ROI's LSD segments, so the sub-pixel polish runs
-too; ``--param polish=none`` to compare). This isolates refinement +
+too; ``--param polish=none`` to compare) and with the survey's frame poses (the sensor
+trajectory, so the level-mounting prior ``tilt_sigma_deg`` applies as in the pipeline;
+``--no-poses`` to compare). This isolates refinement +
 scoring from the candidates/selection stages. Prints identification accuracy, pose
 error vs ground truth (emitter symmetry accounted for), ROC AUC of the score
 (correct vs wrong identification), ms per refined candidate and per frame, iterations,
@@ -81,6 +83,8 @@ def main() -> None:
     ap.add_argument("--sigma-t", type=float, default=0.02, help="m per axis, coarse-pose translation noise")
     ap.add_argument("--sigma-r", type=float, default=1.5, help="deg per axis, coarse-pose rotation noise")
     ap.add_argument("--csv", default=None)
+    ap.add_argument("--no-poses", action="store_true",
+                    help="do not pass the survey's frame poses (no level-mounting prior)")
     a = ap.parse_args()
     sdir = Path(a.survey).parent
     survey = yaml.safe_load(Path(a.survey).read_text())
@@ -102,6 +106,20 @@ def main() -> None:
     cp = np.loadtxt(gt / "camera_poses.tum")
     params = stage_params()
     tp = stage_params("tensors")
+    frame_poses, T_D_C = {}, None
+    if not a.no_poses:
+        # the frame poses as the engine hands them to the stage (sensor trajectory
+        # interpolated at the frame times, T_W_D) and the extrinsic T_D_C
+        from lampflow.frames import open_frame_source
+        from lampflow.pipeline import load_pipeline
+        from lampflow.poses import interpolate, read_tum
+        from lampflow.survey import load_survey
+        sv = load_survey(Path(a.survey), load_pipeline(ROOT / "pipeline.yaml"))
+        fs = open_frame_source(sv.frames, sv.base, sv.path)
+        tq, okp, _ = interpolate(read_tum(sv.poses), fs.times[fs.frame_ids], sv.max_gap_s, sv.on_gap)
+        cols = ("tx", "ty", "tz", "qx", "qy", "qz", "qw")
+        frame_poses = {int(f): pd.DataFrame([dict(zip(cols, tq[i]))]) for i, f in enumerate(fs.frame_ids) if okp[i]}
+        T_D_C = sv.T_D_C
     for kv in a.param:
         k, v = kv.split("=", 1)
         params[k] = type(params[k])(v) if not isinstance(params[k], bool) else v == "true"
@@ -148,7 +166,7 @@ def main() -> None:
                                  "du_px": 0.0, "dv_px": 0.0, **pose_to_row(Tp), "rank": k, "chosen": k == 0})
         t0 = time.perf_counter()
         det = refine_detections(frame, cam, pd.DataFrame(sel_rows), tensors, pd.DataFrame(rois), db, cat,
-                                params=params)["detections"]
+                                frame_poses=frame_poses.get(fid), extrinsic=T_D_C, params=params)["detections"]
         frame_ms.append(1e3 * (time.perf_counter() - t0))
         n_frames += 1
         for d in det.itertuples(index=False):

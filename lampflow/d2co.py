@@ -475,8 +475,36 @@ def _rotvec_left(w, R):
 
 
 @numba.njit(cache=True, nogil=True)
+def _tilt_terms(G, R, A, g, weight):
+    """Level-mounting (gravity) prior: residuals r = G·z_C, z_C = R[:, 2] the lamp's z axis
+    in the camera frame and G (2,3) = the x, y rows of R_W_C divided by σ (rad), so r is
+    the horizontal part of the lamp axis in the world — sin(world tilt) / σ per component.
+    Returns ``weight``·Σr² and, with A.shape[0] == 6, adds ``weight``·JᵀJ to A and
+    ``weight``·Jᵀr to g (J w.r.t. ω, a small rotation left-multiplying R:
+    ∂(Rot(ω)z)/∂ω = −[z]×; t does not enter). G with no rows: no prior, 0."""
+    if G.shape[0] == 0:
+        return 0.0
+    z0, z1, z2 = R[0, 2], R[1, 2], R[2, 2]
+    c = 0.0
+    for k in range(G.shape[0]):
+        rk = G[k, 0] * z0 + G[k, 1] * z1 + G[k, 2] * z2
+        # row k of −G·[z]×, [z]× = [[0,−z2,z1],[z2,0,−z0],[−z1,z0,0]]
+        j0 = -(G[k, 1] * z2 - G[k, 2] * z1)
+        j1 = -(-G[k, 0] * z2 + G[k, 2] * z0)
+        j2 = -(G[k, 0] * z1 - G[k, 1] * z0)
+        c += rk * rk
+        if A.shape[0] == 6:
+            jk = (j0, j1, j2)
+            for a in range(3):
+                g[a] += weight * jk[a] * rk
+                for b in range(3):
+                    A[a, b] += weight * jk[a] * jk[b]
+    return weight * c
+
+
+@numba.njit(cache=True, nogil=True)
 def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, min_depth,
-              max_nfev, ftol, xtol, gtol, curvature, x_scale):
+              max_nfev, ftol, xtol, gtol, curvature, x_scale, G):
     """Levenberg–Marquardt in trust-region form — scipy's ``least_squares`` ``trf`` step
     for step (its reference, tests/test_d2co.py) — on one point set, from (R, t).
 
@@ -493,8 +521,12 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
     |g·v|∞; per trial step ftol: dF < ftol·F with ratio > ¼, xtol: |step| < xtol·(xtol + |x|),
     x = (ω accumulated over the round, t)).
 
+    ``G`` (2,3) adds the level-mounting prior ½|G·z_C|² (:func:`_tilt_terms`, not
+    robustified: a Gaussian on the lamp's world tilt) to the cost, gradient and model;
+    G of shape (0, 3): none.
+
     Returns (R, t, status, nfev, njev, cost): status 0 = budget spent, 1 gtol, 2 ftol,
-    3 xtol, 4 ftol and xtol (scipy's codes); cost = ½δ²Σρ.
+    3 xtol, 4 ftol and xtol (scipy's codes); cost = ½δ²Σρ (+ the prior).
     """
     n = P.shape[0]
     r = np.empty(n)
@@ -503,6 +535,7 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
     J_new = np.empty((n, 6))
     A = np.empty((6, 6))
     A_h = np.empty((6, 6))
+    no_A = np.empty((0, 0))
     g = np.empty(6)
     g_h = np.empty(6)
     d = np.empty(6)
@@ -518,6 +551,7 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
     njev = 1
     cost, w, wc = _robust(r, loss, delta, curvature)
     _normal_equations(r, J, w, wc, A, g)
+    cost += _tilt_terms(G, R, A, g, 0.5)
     # Coleman–Li scaling of t_z (lower bound only), scaled by 1/x_scale as in trf
     v5 = (t[2] - min_depth) / x_scale if g[5] > 0 else 1.0
     Delta = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2] / v5) / x_scale
@@ -569,6 +603,7 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
             _residuals(F, x0, y0, angle_offset, outside, R_new, t_new, P, Pd, cam, r_new, J_new, True)
             nfev += 1
             cost_new, w_new, wc_new = _robust(r_new, loss, delta, curvature)
+            cost_new += _tilt_terms(G, R_new, no_A, g, 0.5)
             actual = cost - cost_new
             step_h_norm = math.sqrt(np.sum(p_h * p_h))
             if pred > 0:
@@ -597,6 +632,7 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
             cost = cost_new
             njev += 1
             _normal_equations(r, J, w_new, wc_new, A, g)
+            _tilt_terms(G, R, A, g, 0.5)
         if status != 0 or nfev >= max_nfev:
             break
     return R, t, status, nfev, njev, cost
@@ -649,7 +685,8 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                 point_source: PointSource, *, max_iterations: int = 50,
                 huber_delta: float = 1.0, loss: str = "huber", reselect_every: int = 10,
                 max_points: int = 300, min_depth_m: float = 0.1,
-                direction_step_m: float = 0.01, optimizer: str = "lm") -> RefineResult:
+                direction_step_m: float = 0.01, optimizer: str = "lm",
+                R_W_C: np.ndarray | None = None, tilt_sigma_deg: float = 0.0) -> RefineResult:
     """D²CO refinement of ``T_C_O`` on a DT3 tensor (paper §3.4).
 
     Minimises Σ ρ(DT3(u_i, v_i, θ_i)) (ρ Huber by default) over the 6-DoF pose subject to
@@ -672,6 +709,15 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     Both count an iteration as a Jacobian evaluation and stop a round on scipy's
     tolerances (ftol 1e-6, xtol 1e-7, gtol 1e-8) or its evaluation budget.
 
+    Level-mounting prior (not in the paper or D²CO): with the frame's camera rotation
+    ``R_W_C`` (world z up, from the survey's pose sensor) and ``tilt_sigma_deg`` > 0, two
+    residuals (x, y of the lamp's z axis in the world, divided by σ in rad: the world tilt
+    over σ) join the DT3 residuals (px, unit weight): ceiling luminaires hang level, and
+    the roll of a long narrow lamp about its axis, which moves its edges by a fraction of
+    a pixel per degree, is otherwise held only by biased edges. The compiled LM adds it
+    as a Gaussian term (:func:`_tilt_terms`); scipy's ``least_squares`` applies its robust
+    loss to it as to the others. No ``R_W_C`` (a frame without a pose) or σ ≤ 0: no prior.
+
     Parameters
     ----------
     tensor : DT3 of the ROI (px).
@@ -686,6 +732,7 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     min_depth_m : lower bound of ``t_z`` (cheirality).
     direction_step_m : see :func:`project_edges`.
     optimizer : ``lm`` | ``scipy`` (see above).
+    R_W_C, tilt_sigma_deg : the level-mounting prior (see above).
     """
     if optimizer not in ("lm", "scipy"):
         raise ValueError(f"optimizer must be lm | scipy, not {optimizer!r}")
@@ -693,6 +740,7 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
         raise ValueError(f"loss must be one of {sorted(_LOSSES)}, not {loss!r}")
     compiled = optimizer == "lm" and numba_supported(camera)
     cam = camera_vector(camera) if compiled else None
+    G = tilt_prior_matrix(R_W_C, tilt_sigma_deg)
     T = np.array(T_init, float)
     if T[2, 3] <= min_depth_m:
         T[2, 3] = min_depth_m + 1e-3
@@ -716,13 +764,13 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                 tensor.values, float(tensor.x0), float(tensor.y0), tensor.angle_offset,
                 float(tensor.outside_cost), np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy(),
                 np.ascontiguousarray(P), Pd, cam, _LOSSES[loss], float(huber_delta),
-                float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE)
+                float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE, G)
             T = np.eye(4)
             T[:3, :3] = R
             T[:3, 3] = t
         else:
             T, status, njev, c = _scipy_round(tensor, camera, T, P, D, loss, huber_delta,
-                                              min_depth_m, direction_step_m, budget)
+                                              min_depth_m, direction_step_m, budget, G)
         total += int(max(njev, 1))
         cost = float(2 * c / n_pts)
         stopped_on_tolerance = status > 0
@@ -743,9 +791,26 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                         view_id=int(view_id), n_points=int(n_pts))
 
 
+def tilt_prior_matrix(R_W_C: np.ndarray | None, tilt_sigma_deg: float) -> np.ndarray:
+    """G (2,3) of the level-mounting prior (:func:`_tilt_terms`): the x, y rows of
+    ``R_W_C`` over σ (rad); shape (0, 3) — no prior — without a rotation or with σ ≤ 0."""
+    if R_W_C is None or not tilt_sigma_deg or tilt_sigma_deg <= 0:
+        return np.zeros((0, 3))
+    R = np.asarray(R_W_C, float).reshape(3, 3)
+    if not np.all(np.isfinite(R)):
+        return np.zeros((0, 3))
+    return np.ascontiguousarray(R[:2, :] / math.radians(float(tilt_sigma_deg)))
+
+
+def world_tilt_deg(T_C_O: np.ndarray, R_W_C: np.ndarray) -> float:
+    """Angle (deg) between the lamp's z axis (emission direction) and world down −z_W."""
+    n = np.asarray(R_W_C, float) @ np.asarray(T_C_O, float)[:3, 2]
+    return math.degrees(math.acos(float(np.clip(-n[2], -1.0, 1.0))))
+
+
 def _scipy_round(tensor: DistanceTensor, camera: Camera, T: np.ndarray, P: np.ndarray,
                  D: np.ndarray, loss: str, huber_delta: float, min_depth_m: float,
-                 direction_step_m: float, budget: int):
+                 direction_step_m: float, budget: int, G: np.ndarray | None = None):
     """One re-selection round of the reference optimizer (``optimizer="scipy"``):
     ``least_squares`` trf from ``T`` with ω about the anchor ``T``'s rotation.
     Returns (T, status, njev, cost ½δ²Σρ)."""
@@ -761,6 +826,14 @@ def _scipy_round(tensor: DistanceTensor, camera: Camera, T: np.ndarray, P: np.nd
             uv, th, J_uv, J_th = _project_local(camera, x[:3], x[3:], Q, Qd)
             val, du, dv, dt = tensor.sample(uv[:, 0], uv[:, 1], th)
             J = du[:, None] * J_uv[:, 0] + dv[:, None] * J_uv[:, 1] + dt[:, None] * J_th
+            if G is not None and len(G):
+                # prior residuals G·Rot(x)·z0 with cv2.Rodrigues' exact rotvec derivative
+                Rx, dR = cv2.Rodrigues(np.asarray(x[:3], float).reshape(3, 1))
+                z0 = R0[:, 2]
+                Jp = np.zeros((len(G), 6))
+                Jp[:, :3] = G @ np.stack([dR[k].reshape(3, 3) @ z0 for k in range(3)], axis=1)
+                val = np.concatenate([val, G @ (Rx @ z0)])
+                J = np.vstack([J, Jp])
             cache[key] = (val, J)
         return cache[key]
 
@@ -1201,11 +1274,12 @@ def _huber_cost(r, delta):
 
 
 @numba.njit(cache=True, nogil=True)
-def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior, acc0):
+def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior, acc0, G):
     """Levenberg–Marquardt (IRLS Huber, δ px) on the point-to-line residuals with fixed
     associations, from (R, t); ``prior`` (6,6) PSD adds the quadratic pull ΔxᵀQΔx (px²) to
     an anchor pose, Δx the (ω, Δt) from the anchor, ``acc0`` at the start (steps add up:
-    first order in ω).
+    first order in ω). ``G`` (2,3): the level-mounting prior |G·z_C|² (:func:`_tilt_terms`,
+    same units as the squared px residuals); shape (0, 3): none.
     Returns (R, t, iterations, cost)."""
     n = P.shape[0]
     r = np.empty(n)
@@ -1218,9 +1292,11 @@ def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior,
     t0 = t.copy()
     acc = acc0.copy()  # accumulated (ω, Δt) from the anchor, for the prior
     Q = prior
+    no_A = np.empty((0, 0))
     _line_residuals(R, t, P, w, cam, A, N, idx, r, J)
     cost = _huber_cost(r, delta)
     cost += acc @ (Q @ acc)
+    cost += _tilt_terms(G, R, no_A, g, 1.0)
     lam = 1e-3
     it = 0
     while it < max_iter:
@@ -1237,6 +1313,7 @@ def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior,
         for a in range(6):
             for b in range(a):
                 H[a, b] = H[b, a]
+        _tilt_terms(G, R, H, g, 1.0)
         H += Q
         g += Q @ acc
         improved = False
@@ -1252,6 +1329,7 @@ def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior,
                 continue
             _line_residuals(Rn, tn, P, w, cam, A, N, idx, rn, Jn)
             cn = _huber_cost(rn, delta)
+            cn += _tilt_terms(G, Rn, no_A, g, 1.0)
             an = acc + s
             cn += an @ (Q @ an)
             if cn < cost:
@@ -1331,7 +1409,7 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
                 max_dist_px: float = 2.0, angle_tol_deg: float = 10.0, extend_px: float = 1.0,
                 huber_delta: float = 0.5, rounds: int = 4, iterations: int = 10,
                 min_associated: int = 12, prior_rot: float = 0.0, prior_t: float = 0.0,
-
+                R_W_C: np.ndarray | None = None, tilt_sigma_deg: float = 0.0,
                 min_depth_m: float = 0.1,
                 weights: Callable | None = None, max_step_px: float = 1.5,
                 image: np.ndarray | None = None, rim: Callable | None = None,
@@ -1349,6 +1427,8 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
     per rad) and ``prior_t`` (px per m) pull the pose towards the input one (a residual
     per unknown; 0 = none): the roll of a long narrow lamp about its axis moves its
     edges by a fraction of a pixel per degree and is easily dragged by a biased edge.
+    ``R_W_C`` and ``tilt_sigma_deg`` > 0 add the level-mounting prior instead (as in
+    :func:`refine_pose`: the lamp's world tilt over σ, against the px residuals).
 
     Emitter outline: with ``image`` and ``rim(P)`` (bool mask of the template points on the
     emitter outline), those points are not matched to segments but to the
@@ -1367,6 +1447,7 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
     P = None
     acc = np.zeros(6)
     Q = np.diag(np.array([prior_rot] * 3 + [prior_t] * 3, np.float64) ** 2)
+    G = tilt_prior_matrix(R_W_C, tilt_sigma_deg)
 
     def points_at(R, t):
         Tk = np.eye(4)
@@ -1409,7 +1490,7 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
         w = np.ones(len(P)) if weights is None else np.ascontiguousarray(weights(P), np.float64)
         R, t, it, c, acc = _polish_round(R, t, P, w, cam, A, N, idx,
                                          float(huber_delta), int(iterations), float(min_depth_m),
-                                         Q, acc)
+                                         Q, acc, G)
         total += int(it)
         rms = math.sqrt(2 * c / max(n_ass, 1))  # ~RMS for inliers (Huber cost ~ r² there)
     out = np.eye(4)

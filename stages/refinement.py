@@ -46,7 +46,20 @@ cached inputs, /tmp/s4c/rerun.py): demo 150 frames, correct ids ≤ 5 m, median 
 3.74 cm, 1.64 → 1.47°; lab seed 303: 8.82 → 7.60 cm but 4.61 → 5.92° (roll of the long
 model_1 about its axis); identifications unchanged on both; ≤ 2 m demo 1.0 → 1.5 cm.
 
-The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F); the detection is
+Level-mounting (gravity) prior (not in the paper; inputs ``frame_poses`` + ``extrinsic``):
+ceiling luminaires hang level and the survey's pose sensor gives the camera's rotation
+in the world for every frame, so D²CO and the polish get two extra residuals, the
+horizontal part of the lamp's z axis in the world over ``tilt_sigma_deg`` /
+``polish_tilt_sigma_deg`` (``lampflow.d2co.refine_pose``). It holds the roll of a long lamp
+about its axis, which the image barely constrains. A frame without a pose gets no prior.
+
+Emitter term (``emitter_iou_power`` > 0, :func:`emitter_overlap`): each refined model's
+identification score is multiplied by the IoU of its projected emitter with the blob's
+saturated region, to that power: a shorter model fitted on part of a longer lamp's
+outline leaves part of the lit emitter uncovered.
+
+The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F, times the emitter
+term); the detection is
 accepted when φ ≥ ``score_threshold`` and F ≥ ``coverage_threshold``. Optional
 coarse-to-fine over models (``prune_after_iterations`` > 0): every model gets that many
 iterations, only the best ``prune_keep`` by the identification score get the rest
@@ -74,7 +87,7 @@ Output ``detections`` (parquet), one row per blob that had at least one selected
 ``fdcm_model_id``   (extra) the model FDCM chose (rank 0), to show what refinement changed
 ``coverage``        (extra) edge-coverage F of the identified model
 ``id_score``        (extra) the ``identify_by`` value of the identified model
-``fit``             (extra) JSON ``{model_id: {phi, p, r, f, id, it, pose}}`` per refined model
+``fit``             (extra) JSON ``{model_id: {phi, p, r, f, id, it, pose[, e]}}`` per refined model
 ==================  ==========================================================================
 """
 from __future__ import annotations
@@ -94,7 +107,7 @@ from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, Seg
                            edge_coverage, polish_pose, project_edges, refine_pose,
                            region_edge_pixels, score_points, subsample)
 from lampflow.templatedb import camera_dir_O, view_slice
-from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row
+from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row, poses_from_table
 
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
                       "converged", "accepted", "reason", "scores", "distance_m",
@@ -388,6 +401,8 @@ def polish_result(m: str, res, segments: SegmentSet | None, views: dict, camera:
                      angle_tol_deg=float(params.get("polish_angle_tol_deg", 10.0)),
                      huber_delta=float(params.get("polish_huber_px", 0.5)),
                      rounds=int(params.get("polish_rounds", 4)),
+                     R_W_C=params.get("_R_W_C"),
+                     tilt_sigma_deg=float(params.get("polish_tilt_sigma_deg", TILT_SIGMA_DEG)),
                      prior_rot=float(params.get("polish_prior_rot", 0.0)),
                      prior_t=float(params.get("polish_prior_t", 0.0)),
                      max_step_px=float(params.get("polish_max_step_px", 1.5)),
@@ -420,9 +435,116 @@ def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
         v["id"] = identification_score(v["phi"], cov, str(params.get("identify_by", "phi_f")))
 
 
+TILT_SIGMA_DEG = 0.5  # shipped default of tilt_sigma_deg / polish_tilt_sigma_deg (pipeline.yaml)
+
+
+def frame_rotation_in_world(frame_poses, extrinsic=None) -> np.ndarray | None:
+    """``R_W_C`` of this frame (``T_W_C = T_W_D · T_D_C``, world z up, DESIGN §2) from its
+    row of the engine's ``frame_poses`` (``tx … qw`` = ``T_W_D``) or a 4×4 ``T_W_D``;
+    ``extrinsic`` ``T_D_C`` (None = identity). None without a (finite) pose."""
+    if frame_poses is None:
+        return None
+    if isinstance(frame_poses, pd.DataFrame):
+        rows = frame_poses.dropna(subset=list(POSE_COLUMNS)) if set(POSE_COLUMNS) <= set(frame_poses.columns) else frame_poses.iloc[0:0]
+        if not len(rows):
+            return None
+        T_W_D = poses_from_table(rows.iloc[:1])[0]
+    else:
+        T_W_D = np.asarray(frame_poses, float).reshape(4, 4)
+    T_D_C = np.eye(4) if extrinsic is None else np.asarray(extrinsic, float).reshape(4, 4)
+    R = (T_W_D @ T_D_C)[:3, :3]
+    return R if np.all(np.isfinite(R)) else None
+
+
+def _densify(poly: np.ndarray, n: int = 8) -> np.ndarray:
+    """A closed polygon's vertices with ``n`` points per edge (distortion bends its edges)."""
+    P = np.asarray(poly, float)
+    s = np.arange(n)[:, None] / n
+    return np.concatenate([P[i] + s * (P[(i + 1) % len(P)] - P[i]) for i in range(len(P))])
+
+
+def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T_ref: np.ndarray,
+                    ref_model: str, level: float, min_depth_m: float = 0.05,
+                    min_best_iou: float = 0.3) -> dict:
+    """IoU of each model's projected emitter polygon (at its refined pose, ``poses``) with
+    the blob's saturated region: the pixels ≥ ``level`` of the 8-connected components that
+    touch the emitter projected at the blob's coarse pose (``T_ref``, model ``ref_model``:
+    the PnP pose the blob's hypotheses came from). The lit emitter is the one thing in the
+    frame that certainly is the lamp; a shorter model fitted on part of a longer lamp's
+    outline (model_2 on model_1 at 0.69× the distance) leaves half of it uncovered, which
+    the edge terms (φ, coverage) do not see. ``{}`` (no information: the caller leaves
+    the scores alone) when there is no saturated pixel there, or when no model reaches
+    ``min_best_iou``: the lit region is then not one emitter (glare flooding into a bright
+    surround). On the demo and lab surveys the best model's IoU was ≥ 0.75 in every
+    accepted sighting (/tmp/s4e/emit.py)."""
+    H, W = frame.shape[:2]
+
+    def proj(m, T):
+        P = _densify(emitter_polygon_O(catalogue, m))
+        Xc = P @ T[:3, :3].T + T[:3, 3]
+        if np.any(Xc[:, 2] <= min_depth_m):
+            return None
+        return camera.project(T, P)
+
+    ref = proj(ref_model, T_ref)
+    if ref is None:
+        return {}
+    lo, hi = ref.min(0), ref.max(0)
+    pad = np.maximum(hi - lo, 10.0)
+    x0, y0 = np.clip(np.floor(lo - pad).astype(int), 0, [W, H])
+    x1, y1 = np.clip(np.ceil(hi + pad).astype(int) + 1, 0, [W, H])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return {}
+    sub = (frame[y0:y1, x0:x1] >= level).astype(np.uint8)
+    if not sub.any():
+        return {}
+    n, lab = cv2.connectedComponents(sub, connectivity=8)
+
+    def mask(uv):
+        mk = np.zeros(sub.shape, np.uint8)
+        cv2.fillPoly(mk, [np.round((uv - [x0, y0]) * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+        return mk.astype(bool)
+
+    touch = np.unique(lab[mask(ref) & (sub > 0)])
+    touch = touch[touch > 0]
+    if not len(touch):
+        return {}
+    blob = np.isin(lab, touch)
+    a_blob = float(blob.sum())
+    out = {}
+    for m, T in poses.items():
+        uv = proj(m, T)
+        if uv is None:
+            out[m] = 0.0
+            continue
+        inter = float((mask(uv) & blob).sum())
+        area = abs(cv2.contourArea(uv.astype(np.float32)))
+        out[m] = inter / max(area + a_blob - inter, 1.0)
+    return out if out and max(out.values()) >= min_best_iou else {}
+
+
+def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalogue, T_ref: np.ndarray,
+                       ref_model: str, params: dict) -> None:
+    """Multiply each model's identification score by its :func:`emitter_overlap` to the
+    power ``emitter_iou_power`` (0 = off); the IoU is kept as ``results[m]["e"]``."""
+    k = float(params.get("emitter_iou_power", EMITTER_IOU_POWER))
+    if k <= 0 or catalogue is None:
+        return
+    iou = emitter_overlap(frame, camera, {m: v["res"].T_C_O for m, v in results.items()}, catalogue,
+                          T_ref, ref_model, float(params.get("emitter_level", 230.0)),
+                          min_best_iou=float(params.get("emitter_min_iou", 0.3)))
+    for m, v in results.items():
+        v["e"] = iou.get(m, float("nan"))
+        if iou:
+            v["id"] *= iou[m] ** k
+
+
+EMITTER_IOU_POWER = 2.0  # shipped default of emitter_iou_power (pipeline.yaml)
+
+
 def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame,
                       tensors: ArrayTree, rois: pd.DataFrame, templates: ArrayTree,
-                      catalogue=None, *, params: dict) -> dict:
+                      catalogue=None, frame_poses=None, extrinsic=None, *, params: dict) -> dict:
     """Refine, score and identify every selected blob of one frame (paper §3.4).
 
     Parameters
@@ -433,6 +555,10 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
     tensors, rois : this frame's ``tensors`` stage outputs.
     templates : the template DB.
     catalogue : the lamp catalogue (model ids, emitter polygons, body heights).
+    frame_poses, extrinsic : optional, this frame's row of the engine's ``frame_poses``
+        (``T_W_D``) and ``T_D_C``: with them (and ``tilt_sigma_deg`` /
+        ``polish_tilt_sigma_deg`` > 0) D²CO and the polish get the level-mounting prior
+        (``lampflow.d2co.refine_pose``); without a pose, none.
     params : ``max_iterations``, ``huber_delta`` (px, the loss's f_scale), ``loss`` (huber |
         cauchy | arctan | soft_l1), ``score_threshold`` (φ), ``coverage_threshold`` (F),
         ``grad_threshold`` (normalised gradient magnitude, intensity/px in [0, 1] units),
@@ -443,7 +569,9 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         ``reselect_every`` (iterations), ``max_points``, ``min_depth_m``, ``tensor``
         (which ROI array: ``dt3_smooth`` or ``dt3``), ``optimizer`` (``lm`` | ``scipy``,
         see ``lampflow.d2co.refine_pose``), ``prune_after_iterations``/``prune_keep``,
-        ``max_depth_change`` (0 = off), ``polish`` (winner | all | none) and the
+        ``max_depth_change`` (0 = off), ``tilt_sigma_deg``, ``polish_tilt_sigma_deg``
+        (deg, 0 = no level-mounting prior), ``emitter_iou_power`` (0 = off) and
+        ``emitter_level`` (grey level of the saturated region), ``polish`` (winner | all | none) and the
         ``polish_*`` options of :func:`polish_result` / :func:`_roi_segments` (pipeline.yaml).
         Missing optional keys take the shipped defaults (pipeline.yaml).
 
@@ -468,7 +596,10 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                reselect_every=int(params["reselect_every"]),
                max_points=int(params["max_points"]),
                min_depth_m=float(params["min_depth_m"]),
-               optimizer=str(params.get("optimizer", "lm")))
+               optimizer=str(params.get("optimizer", "lm")),
+               R_W_C=frame_rotation_in_world(frame_poses, extrinsic),
+               tilt_sigma_deg=float(params.get("tilt_sigma_deg", TILT_SIGMA_DEG)))
+    params = {**params, "_R_W_C": opt["R_W_C"]}  # for polish_result
     score_opt = dict(grad_threshold=float(params["grad_threshold"]),
                      offimage_score=float(params["offimage_score"]))
     rows = []
@@ -541,6 +672,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 if pol["phi"] >= v["phi"] - loss_max:
                     results[m] = pol
         score_results(results, edges, params)
+        apply_emitter_term(results, frame, camera, catalogue, pose_from_row(chosen), str(chosen["model_id"]), params)
         if first is not opt:
             for m in sorted(results, key=lambda m: -results[m]["id"])[:keep]:
                 r0 = results[m]["res"]
@@ -549,6 +681,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 r1.iterations += r0.iterations
                 results[m] = self_eval(m, r1, views, camera, gradient, score_opt)
             score_results(results, edges, params)
+            apply_emitter_term(results, frame, camera, catalogue, pose_from_row(chosen), str(chosen["model_id"]), params)
         # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
         best = max(results, key=lambda m: results[m]["id"])
         if polish == "winner":
@@ -574,6 +707,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                      "fit": json.dumps({m: {"phi": round(v["phi"], 4), "p": round(v["cov"].precision, 4),
                                             "r": round(v["cov"].recall, 4), "f": round(v["cov"].f, 4),
                                             "id": round(v["id"], 4), "it": int(v["res"].iterations),
+                                            **({"e": round(float(v["e"]), 4)} if np.isfinite(v.get("e", np.nan)) else {}),
                                             "pose": [round(float(x), 5) for x in pose_to_row(v["res"].T_C_O).values()]}
                                         for m, v in results.items()})})
     df = pd.DataFrame(rows)

@@ -414,3 +414,73 @@ def test_polish_leaves_a_pose_alone_without_segments_or_far_off():
     far[:3, 3] += [0.05, 0.0, 0.0]  # ~12 px off: nothing within the 2 px gate
     out = polish_pose(segs, CAM, far, src)
     assert out.n_associated < 12 and np.array_equal(out.T_C_O, far)
+
+
+def test_level_mounting_prior_pulls_a_wrong_roll_back_to_level():
+    """The gravity prior (``R_W_C``, ``tilt_sigma_deg``): a level 1.23 m × 0.16 m lamp
+    (model_1's emitter) at 3.5 m, started 4° rolled about its long axis, which the image
+    barely constrains. Measured: without the prior D²CO ends 3.6° from level, with
+    σ 0.5° 1.4–1.6° (scipy's, whose Huber loss also takes the prior: 2.1°), σ 0.25°
+    0.6–0.75°. Without a camera rotation there is no prior: the same pose as σ = 0."""
+    from lampflow.d2co import tilt_prior_matrix, world_tilt_deg
+    EM, HO = (1.23, 0.16), (1.27, 0.20)
+    P, D = lamp_edges(EM, HO)
+    src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+    T = true_pose(yaw_deg=20.0, tilt_deg=30.0, t=(0.2, -0.1, 3.5))
+    R_W_C = (Rotation.from_euler("z", 25, degrees=True).as_matrix() @ np.diag([1.0, -1, -1])) @ T[:3, :3].T
+    assert world_tilt_deg(T, R_W_C) < 1e-6  # the lamp hangs level
+    img = draw_frame(T, emitter=EM, housing=HO)
+    uv = CAM.project(T, P)
+    (x0, y0), (x1, y1) = np.floor(uv.min(0) - 60).astype(int), np.ceil(uv.max(0) + 60).astype(int)
+    tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+    dt = DistanceTensor(tens.dt3_smooth, x0=tens.origin[0], y0=tens.origin[1])
+    assert tilt_prior_matrix(None, 0.5).shape == (0, 3) and tilt_prior_matrix(R_W_C, 0.0).shape == (0, 3)
+    for roll in (4.0, -4.0):
+        T0 = T.copy()
+        T0[:3, :3] = T[:3, :3] @ Rotation.from_euler("x", roll, degrees=True).as_matrix()
+        tilt = {}
+        for key, R, s, opt in (("none", None, 0.0, "lm"), ("nopose", None, 0.5, "lm"),
+                               ("0.5", R_W_C, 0.5, "lm"), ("0.25", R_W_C, 0.25, "lm"),
+                               ("scipy", R_W_C, 0.5, "scipy")):
+            res = refine_pose(dt, CAM, T0, src, max_iterations=50, R_W_C=R, tilt_sigma_deg=s, optimizer=opt)
+            tilt[key] = world_tilt_deg(res.T_C_O, R_W_C)
+            if key == "none":
+                base = res.T_C_O
+            if key == "nopose":
+                assert np.array_equal(res.T_C_O, base)  # no pose: no prior
+        assert tilt["none"] > 3.0, tilt
+        assert tilt["0.5"] < 0.5 * tilt["none"] and tilt["0.25"] < 1.0, tilt
+        assert tilt["0.25"] < tilt["0.5"], tilt
+        assert tilt["scipy"] < 0.7 * tilt["none"], tilt
+
+
+def test_level_mounting_prior_in_the_polish():
+    """The polish takes the same prior: on the saturated model_1-sized level lamp, from a
+    pose 3° rolled about its long axis, without the prior the polish ends 2.05° from
+    level on the segments alone and 0.64° with the emitter's saturation shoulder; with
+    σ 0.25° 0.53° and 0.17° (measured)."""
+    from lampflow.d2co import subsample, world_tilt_deg
+    EM, HO = (1.23, 0.16), (1.27, 0.20)
+    P, D = lamp_edges(EM, HO)
+    rim = np.zeros(len(P), bool)
+    rim[:len(rect_edges(*EM)[0])] = True  # lamp_edges lists the emitter's first
+    src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+    T = true_pose(yaw_deg=20.0, tilt_deg=35.0, t=(0.2, -0.1, 3.0))
+    R_W_C = (Rotation.from_euler("z", -10, degrees=True).as_matrix() @ np.diag([1.0, -1, -1])) @ T[:3, :3].T
+    img = draw_saturated_frame(T, emitter=EM, housing=HO)
+    uv = CAM.project(T, P)
+    (x0, y0), (x1, y1) = np.floor(uv.min(0) - 60).astype(int), np.ceil(uv.max(0) + 60).astype(int)
+    tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+    segs = SegmentSet.from_array(tens.segments, offset_px=0.125)
+    segs = segs.subset(segs.bright_side(img) < 240)
+    T0 = T.copy()
+    T0[:3, :3] = T[:3, :3] @ Rotation.from_euler("x", 3.0, degrees=True).as_matrix()
+    for shoulder in (False, True):
+        kw = dict(image=img, rim=lambda Q: rim[subsample(len(P), 300)]) if shoulder else {}
+        free = polish_pose(segs, CAM, T0, src, max_points=300, max_step_px=4.0, **kw)
+        prior = polish_pose(segs, CAM, T0, src, max_points=300, max_step_px=4.0, R_W_C=R_W_C,
+                            tilt_sigma_deg=0.25, **kw)
+        assert free.n_associated >= 12 and prior.n_associated >= 12
+        t_free, t_prior = world_tilt_deg(free.T_C_O, R_W_C), world_tilt_deg(prior.T_C_O, R_W_C)
+        assert t_prior < 0.6 * t_free and t_prior < 0.6, (shoulder, t_free, t_prior)
+        assert np.linalg.norm(prior.T_C_O[:3, 3] - T[:3, 3]) < 0.025

@@ -311,3 +311,66 @@ def test_polish_sharpens_the_pose_and_never_lowers_the_score(catalogue, db):
             assert np.median(errs["winner"]) < 0.003, errs
         else:
             assert np.all(np.array(errs["winner"]) <= np.array(errs["none"]) + 0.005), errs
+
+
+def test_level_mounting_prior_pulls_a_wrong_roll_back_to_level(catalogue, db):
+    """With the frame's pose (``frame_poses`` row = ``T_W_D``, ``extrinsic`` = ``T_D_C``)
+    D²CO and the polish get the level-mounting prior (``tilt_sigma_deg``): the rendered
+    model_1 — 1.27 m long, hung level — started rolled 3° / 5° about its long axis (3.5° /
+    5.5° from level). Measured: without the prior it ends 2.7° from level, with σ 0.5°
+    (shipped) 1.2° (σ 0.25°: 0.86°, 0.1°: 0.28°), 3.4 cm from the true position. Without
+    a pose there is no prior: the detections are exactly those of ``tilt_sigma_deg`` 0."""
+    from lampflow.d2co import world_tilt_deg
+    model_id, yaw, tilt, t, seed = CASES[0]
+    T = lamp_pose(yaw, tilt, t)
+    sigma = float(PARAMS["tilt_sigma_deg"])
+    assert sigma > 0
+    # a world in which this lamp hangs level (O's +z = world down) and the camera looks up at it
+    R_W_O = Rotation.from_euler("z", 30, degrees=True).as_matrix() @ np.diag([1.0, -1, -1])
+    T_W_C = make_pose(Rotation.from_matrix(R_W_O @ T[:3, :3].T), (2.0, 1.0, 1.5))
+    T_D_C = make_pose(Rotation.from_euler("xyz", [2.0, -91.0, 1.0], degrees=True), (0.05, 0.0, -0.1))
+    poses = pd.DataFrame([{"t": 0.0, **pose_to_row(T_W_C @ invert(T_D_C))}])
+    R_W_C = T_W_C[:3, :3]
+    assert world_tilt_deg(T, R_W_C) < 1e-6
+    for roll in (3.0, 5.0):
+        rng = np.random.default_rng(seed)
+        img, tensors, rois, selection = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+        for i in range(len(selection)):
+            T0 = pose_from_row(selection.iloc[i])
+            T0[:3, :3] = T0[:3, :3] @ Rotation.from_euler("x", roll, degrees=True).as_matrix()
+            for k, v in pose_to_row(T0).items():
+                selection.loc[i, k] = v
+        start = world_tilt_deg(pose_from_row(selection.iloc[0]), R_W_C)
+        run = lambda **kw: refine_detections(img, CAM, selection, tensors, rois, db, catalogue, **kw)["detections"]  # noqa: E731
+        free = run(params=dict(PARAMS, tilt_sigma_deg=0.0, polish_tilt_sigma_deg=0.0))
+        nopose = run(params=PARAMS)
+        pd.testing.assert_frame_equal(nopose, free)  # no pose, no prior
+        level = run(params=PARAMS, frame_poses=poses, extrinsic=T_D_C)
+        assert free.iloc[0]["model_id"] == level.iloc[0]["model_id"] == model_id
+        t_free = world_tilt_deg(pose_from_row(free.iloc[0]), R_W_C)
+        t_level = world_tilt_deg(pose_from_row(level.iloc[0]), R_W_C)
+        e_t = np.linalg.norm(pose_from_row(level.iloc[0])[:3, 3] - T[:3, 3])
+        assert t_level < 0.6 * t_free and t_level < 1.5 and t_level < 0.5 * start, (roll, start, t_free, t_level)
+        assert e_t < 0.04, e_t
+
+
+def test_emitter_overlap_sees_a_shorter_model_fitted_inside_the_lamp(catalogue, db):
+    """``emitter_overlap`` (the ``emitter_iou_power`` identification term): on the rendered
+    model_1 (emitter white, saturated) its own emitter at the true pose covers the lit
+    region; model_2 (model_1's cross-section, half its length) where the missing-model
+    start puts it — same image centre, 0.69× the distance — covers only part of it;
+    model_4 has model_1's emitter exactly, so the term cannot tell those two apart. A
+    frame with nothing saturated gives no term ({})."""
+    from lampflow.stages.refinement import emitter_overlap
+    model_id, yaw, tilt, t, seed = CASES[0]
+    T = lamp_pose(yaw, tilt, t)
+    img = render_lamp(catalogue.models[model_id], T, seed)
+    T2 = T.copy()
+    T2[:3, 3] *= np.sqrt((0.58 * 0.16) / (1.23 * 0.16))
+    T_ref = perturb(T, np.random.default_rng(3))
+    iou = emitter_overlap(img, CAM, {"model_1": T, "model_2": T2, "model_4": T}, catalogue, T_ref,
+                          "model_1", 230.0)
+    assert iou["model_1"] > 0.85, iou
+    assert iou["model_2"] < 0.8 * iou["model_1"], iou
+    assert iou["model_4"] == pytest.approx(iou["model_1"]), iou
+    assert emitter_overlap(np.full_like(img, 120), CAM, {"model_1": T}, catalogue, T_ref, "model_1", 230.0) == {}
