@@ -1,10 +1,12 @@
 """End-to-end throughput of the shipped pipeline on a synthetic lab survey.
 
     PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/end_to_end.py \
-        [--frames 600] [--seed 303] [--size 640x480] [--scheduler processes] [--work DIR] [--json]
+        [--frames 600] [--seed 303] [--size 640x480] [--scheduler processes] [--work DIR]
+        [--warmup-frames 16] [--json]
 
-Renders (or reuses, when present in ``--work``) a ``lab`` survey, then, in one
-process and one after the other on the same frames:
+Renders (or reuses, when present in ``--work``) a ``lab`` survey, runs an untimed
+cold run of a ``--warmup-frames`` survey of the same scene (numba's on-disk kernel
+caches; see main()), then, in one process and one after the other on the same frames:
 
 1. a cold run with 1 worker (fresh cache),
 2. a cold run with 2 workers (fresh cache),
@@ -94,10 +96,21 @@ def main() -> None:
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--scheduler", default="processes")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lampflow_bench_end_to_end"))
+    ap.add_argument("--warmup-frames", type=int, default=16,
+                    help="frames of an untimed cold run first (0: none)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     survey = ensure_survey(args.work, args.frames, args.seed, size)
+    # Untimed warm-up on a short survey of the same scene: numba compiles a kernel on its first
+    # call after a code change and caches it on disk, so without it the first timed run (1
+    # worker) pays every compilation. Measured at 3c9206a, 600 frames, idle machine: 1-worker
+    # CPU 1267 ms/frame against 877 for the 2-worker run that followed, a speed-up of 2.42
+    # that was the compilations; with warm caches (120 frames) 839 against 781 ms, 1.54.
+    tw0 = 0.0
+    if args.warmup_frames > 0:
+        warm_survey = ensure_survey(args.work, args.warmup_frames, args.seed, size)
+        tw0, _ = cold_run(warm_survey, args.work / "cache_warmup", args.scheduler, 1)
     load0 = os.getloadavg()[0]
 
     t1, s1 = cold_run(survey, args.work / "cache_1", args.scheduler, 1)
@@ -118,7 +131,7 @@ def main() -> None:
         "cores_busy_1_worker": round(s1["cpu_s"] / t1, 2), "cores_busy_2_workers": round(s2["cpu_s"] / t2, 2),
         "cpu_ms_per_frame_1_worker": round(s1["cpu_s"] / n * 1e3, 1),
         "cpu_ms_per_frame_2_workers": round(s2["cpu_s"] / n * 1e3, 1),
-        "load_avg_1min_start": load0,
+        "load_avg_1min_start": load0, "warmup_s": round(tw0, 2),
         "entries": s2["computed"], "warm_computed": sw["computed"],
         "stage_share": {k: round(r["seconds"] / total, 4) for k, r in rec.items()},
         "stage_ms_per_frame": {k: round(r["seconds"] / n * 1e3, 2) for k, r in rec.items()},
