@@ -64,6 +64,7 @@ stages:
       thin_min_aspect: 4.0      # ... and this elongated are kept whole by the opening (far grazing lamps); 0 width: off
       thin_outline_max_width_px: 10.0 # px; blobs this thin (minAreaRect) are outlined at the edge iso-level, not T_U; 0: off
       thin_outline_grow_px: 6.0       # ... unless that outline strays further than this from every T_U pixel
+      thin_outline_min_aspect: 3.0    # ... and only bands at least this elongated (louvre cells, ~2:1, are not far lamps; stages/candidates.py)
       merge_distance_px: 6      # px, contours closer than this merge into one blob (convex hull)
       louvre_merge: true        # also merge the cells of a louvre (model_4) whatever their gap (stages/candidates.py: louvre_groups)
       louvre_gap_ratio: 2.0     # ... gap <= this x the cells' facing side

@@ -99,7 +99,11 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    contours that stay open (the crop grows to 64 px around the blob) or stray more
    than ``thin_outline_grow_px`` from every ``T_U`` pixel (the level joins a lit
    housing side or a wall) leave the blob as it was; other blobs wholly inside the
-   contours (pieces of the same crest) join it. Measured with benchmarks/candidates.py,
+   contours (pieces of the same crest) join it; only a band at least
+   ``thin_outline_min_aspect`` (3) times longer than wide is one: a louvre cell (≈ 2:1,
+   demo frame 0) outlined so became a "lamp" 12–15 m away (demo: 7 false fused lamps,
+   per-frame precision 0.88; with the guard 0 false, 0.97, lab + office recall unchanged
+   at 0.9887). Measured with benchmarks/candidates.py,
    lab + office, seeds 101/202, 640×480 + 800×600 (1498 eligible lamp-frames): recall
    0.948 → 0.972 with 6 px, distractors rejected 0.995 → 0.996 of 1311, pooled median
    corner error of eligible unoccluded lamps 0.882 → 0.849 px (lab seed 202 640×480
@@ -330,6 +334,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "thin_min_aspect": 4.0,
     "thin_outline_max_width_px": 10.0,
     "thin_outline_grow_px": 6.0,
+    "thin_outline_min_aspect": 3.0,
     "merge_distance_px": 6,
     "louvre_merge": True,
     "louvre_gap_ratio": 2.0,
@@ -578,7 +583,8 @@ def refine_corners(poly: np.ndarray, smooth: np.ndarray, level: float, bbox, par
 
 
 def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray, level: float, f: float,
-                      max_width_px: float, grow_px: float = 6.0, max_pad_px: int = 64) -> list[np.ndarray] | None:
+                      max_width_px: float, grow_px: float = 6.0, max_pad_px: int = 64,
+                      min_aspect: float = 0.0) -> list[np.ndarray] | None:
     """Outline of a thin blob at the emitter-edge iso-level instead of the threshold.
 
     A far lamp seen at grazing elevation is a band 2–4 px wide; blurred (optics, sensor,
@@ -609,7 +615,7 @@ def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray
     if max_width_px <= 0 or len(pts) < 4:
         return None
     (_, _), (a, b), _ = cv2.minAreaRect(pts.astype(np.float32))
-    if min(a, b) > max_width_px:
+    if min(a, b) > max_width_px or max(a, b) < min_aspect * min(a, b):
         return None
     lev = edge_level(smooth, level, blob["bbox"], f)
     centres = pts.reshape(-1, 4, 2).mean(1)     # boundary pixel centres (points are their corners)
@@ -650,7 +656,8 @@ def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray
 
 
 def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np.ndarray, level: float,
-                       f: float, max_width_px: float, grow_px: float = 6.0) -> list[dict[str, Any]]:
+                       f: float, max_width_px: float, grow_px: float = 6.0,
+                       min_aspect: float = 0.0) -> list[dict[str, Any]]:
     """Blobs with the outline of each thin saturated blob replaced by :func:`thin_blob_outline`'s.
 
     A replaced blob's ``points`` are its contours' vertices (sub-pixel), ``area`` their
@@ -670,7 +677,7 @@ def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np
     for i, blob in enumerate(out):
         if gone[i] or not blob["peak"]:
             continue
-        loops = thin_blob_outline(blob, smooth, mask, level, f, max_width_px, grow_px)
+        loops = thin_blob_outline(blob, smooth, mask, level, f, max_width_px, grow_px, min_aspect=min_aspect)
         if loops is None:
             continue
         outline = np.concatenate(loops)
@@ -1490,7 +1497,8 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
               if p["subpixel_corners"] or p["thin_outline_max_width_px"] > 0 else None)
     if p["thin_outline_max_width_px"] > 0:
         blobs = thin_blob_outlines(blobs, smooth, mask, t_upper - 0.5, float(p["subpixel_level"]),
-                                   float(p["thin_outline_max_width_px"]), float(p["thin_outline_grow_px"]))
+                                   float(p["thin_outline_max_width_px"]), float(p["thin_outline_grow_px"]),
+                                   min_aspect=float(p["thin_outline_min_aspect"]))
     R_W_C = camera_rotation_in_world(frame_poses, extrinsic)
 
     if p["border_margin_px"] >= 0 and p["border_complete_max_frac"] > 0:

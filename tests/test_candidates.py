@@ -688,6 +688,28 @@ def test_thin_outline_keeps_to_the_crest():
     assert thin_blob_outline(find_blobs(wmask, 1, 6)[0], wide, wmask, 241.5, 0.8, 6.0, 6.0) is None
 
 
+def test_thin_outline_only_for_elongated_bands():
+    """A louvre cell (a short 2:1 lit patch, demo frame 0: cells 13x9 px) is not a far lamp's band:
+    outlined at the edge level it grew into a 'lamp' 12-15 m away (7 false fused lamps on the demo)."""
+    from lampflow.stages.candidates import DEFAULT_PARAMS as P, thin_blob_outline
+    yy, xx = np.mgrid[0:60, 0:120].astype(float)
+
+    def blob_of(x0, x1):
+        smooth = 60 + 190 * np.exp(-0.5 * ((yy - 30) / 1.2) ** 2) * ((xx > x0) & (xx < x1))
+        mask = np.where(smooth >= 242, 255, 0).astype(np.uint8)
+        blobs = find_blobs(mask, 1, 6)
+        assert len(blobs) == 1
+        return blobs[0], smooth, mask
+
+    aspect = float(P["thin_outline_min_aspect"])
+    assert aspect > 2.5
+    cell = blob_of(50, 53)            # crest 2 px long, 1 px tall (a louvre cell is ~2:1)
+    band = blob_of(20, 100)           # a far lamp's band
+    assert thin_blob_outline(*cell, 241.5, 0.8, 10.0, 6.0, min_aspect=aspect) is None
+    assert thin_blob_outline(*cell, 241.5, 0.8, 10.0, 6.0, min_aspect=0.0) is not None
+    assert thin_blob_outline(*band, 241.5, 0.8, 10.0, 6.0, min_aspect=aspect) is not None
+
+
 def test_lamp_cut_by_the_border_is_found_with_its_pose(catalogue):
     from lampflow.stages.candidates import border_cut_corners, solve_horizontal_emitter_pose
     model = catalogue["model_2"]
