@@ -330,14 +330,20 @@ def _roi_of_blob(rois: pd.DataFrame) -> dict:
     return out
 
 
+def _roi_row(blob_id: int, rois: pd.DataFrame, cache: dict):
+    """The ``rois`` row of the ROI holding ``blob_id`` (``None`` if none); the blob → ROI map
+    is built once per frame in ``cache``."""
+    if "_roi_of_blob" not in cache:
+        cache["_roi_of_blob"] = _roi_of_blob(rois)
+    return cache["_roi_of_blob"].get(int(blob_id))
+
+
 def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str,
                 cache: dict | None = None):
     """The DT3 of the ROI holding ``blob_id`` (``None`` if there is none); ``cache`` (per
     frame) keeps the blob → ROI map and each ROI's tensor for the other blobs it holds."""
     cache = {} if cache is None else cache
-    if "_roi_of_blob" not in cache:
-        cache["_roi_of_blob"] = _roi_of_blob(rois)
-    r = cache["_roi_of_blob"].get(int(blob_id))
+    r = _roi_row(blob_id, rois, cache)
     if r is None:
         return None
     name = f"roi_{int(r.roi_id)}/{key}"
@@ -354,9 +360,7 @@ def _roi_segments(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, params: 
                   cache: dict) -> SegmentSet | None:
     """The LSD segments (tensors stage: ``roi_{i}/segments``, frame px) of the ROI holding
     ``blob_id``, as a :class:`lampflow.d2co.SegmentSet` for the polish (``None`` if none)."""
-    if "_roi_of_blob" not in cache:
-        cache["_roi_of_blob"] = _roi_of_blob(rois)
-    r = cache["_roi_of_blob"].get(int(blob_id))
+    r = _roi_row(blob_id, rois, cache)
     if r is None:
         return None
     name = f"roi_{int(r.roi_id)}/segments"
