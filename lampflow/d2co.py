@@ -297,18 +297,22 @@ def _project(X, Y, Z, cam):
             dv_dx * iz, dv_dy * iz, -(dv_dx * x + dv_dy * y) * iz)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rotate_row(R, A, i):
+    """``R · A[i]`` as three scalars (inlined into the kernels: no array per point)."""
+    return (R[0, 0] * A[i, 0] + R[0, 1] * A[i, 1] + R[0, 2] * A[i, 2],
+            R[1, 0] * A[i, 0] + R[1, 1] * A[i, 1] + R[1, 2] * A[i, 2],
+            R[2, 0] * A[i, 0] + R[2, 1] * A[i, 1] + R[2, 2] * A[i, 2])
+
+
 @numba.njit(cache=True, nogil=True)
 def _project_edges_kernel(R, t, P, Pd, cam, uv, theta, J_uv, J_th, want_jac):
     """Project ``R·P + t`` and ``R·Pd + t``: uv (N,2), edge angle θ (N,), and with
     ``want_jac`` their derivatives (N,2,6), (N,6) w.r.t. (ω, t) of the left-multiplied small
     rotation ``Rodrigues(ω)·R`` at ω = 0 (dX/dω = −[R·P]×) and the translation."""
     for i in range(P.shape[0]):
-        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
-        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
-        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
-        W0 = R[0, 0] * Pd[i, 0] + R[0, 1] * Pd[i, 1] + R[0, 2] * Pd[i, 2]
-        W1 = R[1, 0] * Pd[i, 0] + R[1, 1] * Pd[i, 1] + R[1, 2] * Pd[i, 2]
-        W2 = R[2, 0] * Pd[i, 0] + R[2, 1] * Pd[i, 1] + R[2, 2] * Pd[i, 2]
+        Y0, Y1, Y2 = _rotate_row(R, P, i)
+        W0, W1, W2 = _rotate_row(R, Pd, i)
         u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
         ud, vd, b0, b1, b2, d0, d1, d2 = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)
         eu = ud - u
@@ -335,12 +339,8 @@ def _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, want_ja
     """Residuals DT3(u_i, v_i, θ_i) (px) and, with ``want_jac``, their Jacobian (N,6)
     w.r.t. (ω, t) at ω = 0."""
     for i in range(P.shape[0]):
-        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
-        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
-        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
-        W0 = R[0, 0] * Pd[i, 0] + R[0, 1] * Pd[i, 1] + R[0, 2] * Pd[i, 2]
-        W1 = R[1, 0] * Pd[i, 0] + R[1, 1] * Pd[i, 1] + R[1, 2] * Pd[i, 2]
-        W2 = R[2, 0] * Pd[i, 0] + R[2, 1] * Pd[i, 1] + R[2, 2] * Pd[i, 2]
+        Y0, Y1, Y2 = _rotate_row(R, P, i)
+        W0, W1, W2 = _rotate_row(R, Pd, i)
         u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
         ud, vd, b0, b1, b2, d0, d1, d2 = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)
         eu = ud - u
@@ -1244,9 +1244,7 @@ def _line_residuals(R, t, P, w, cam, A, N, idx, r, J):
             for k in range(6):
                 J[i, k] = 0.0
             continue
-        Y0 = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2]
-        Y1 = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2]
-        Y2 = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2]
+        Y0, Y1, Y2 = _rotate_row(R, P, i)
         u, v, a0, a1, a2, c0, c1, c2 = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
         nx, ny = N[j, 0], N[j, 1]
         wi = w[i]
