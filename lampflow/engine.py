@@ -353,14 +353,27 @@ def cap_task_threads(threads: int | None = None) -> int:
 
 
 def _dask_worker_threads() -> int | None:
-    """In a worker of a dask cluster started by others (dask worker --nthreads N): cores // N."""
+    """In a worker of a dask cluster started by others: cores // the threads of all the worker
+    processes on this host (`dask worker --nworkers 2 --nthreads 1` is 2 threads, not 1), as the
+    scheduler lists them when this process's first task runs; the worker's own --nthreads when
+    the scheduler cannot be asked."""
     if "distributed" not in sys.modules:
         return None
     try:
         from distributed import get_worker
-        return task_threads(get_worker().state.nthreads)
+        worker = get_worker()
     except (ValueError, AttributeError):   # not in a worker
         return None
+    threads = worker.state.nthreads
+    try:
+        from distributed import get_client
+        from distributed.comm import get_address_host
+        host = get_address_host(worker.address)
+        workers = get_client().scheduler_info(n_workers=-1)["workers"].values()
+        threads = max(threads, sum(w["nthreads"] for w in workers if w.get("host") == host))
+    except Exception:   # noqa: BLE001 - an old or unreachable scheduler: this worker's own threads
+        pass
+    return task_threads(threads)
 
 
 def _init_worker(threads: int) -> None:

@@ -186,6 +186,9 @@ def test_schedulers_give_identical_artifacts(tmp_path):
         plan = build_plan(TOY_PIPELINE, load_survey(s, load_pipeline(TOY_PIPELINE)), s.parent / "cache")
         with Client(f"tcp://127.0.0.1:{port}", timeout="30s") as client:
             _check_workers_see(client, plan, None)                      # everything readable: no error
+            # the 2 worker processes of one `dask worker --nworkers 2` share the host's cores
+            from lampflow.engine import _dask_worker_threads, task_threads
+            assert client.submit(_dask_worker_threads, pure=False).result() == task_threads(2)
             with pytest.raises(InputError, match="cannot read .*not-mounted.*every worker sees"):
                 _check_workers_see(client, plan, tmp_path / "not-mounted" / "plan.pickle")
     finally:
