@@ -59,6 +59,8 @@ stages:
       b_lower: 0.015            # paper B_l (T_U: first rise of the histogram after T_L)
       require_peak: true        # a contour needs a saturated core (>= max(T_P, peak_min_level)) to get hypotheses (stages/candidates.py)
       peak_min_level: 230       # grey level floor of that core
+      core_split: true          # T_U < peak_min_level: a failing blob that is mostly unsaturated is replaced by its cores' blobs (stages/candidates.py)
+      core_split_max_fill: 0.5  # ... "mostly": saturated core pixels < this fraction of the blob
       opening_kernel: 3         # px, elliptic structuring element of the opening
       thin_max_width_px: 6.0    # px; saturated components this thin (minAreaRect) ...
       thin_min_aspect: 4.0      # ... and this elongated are kept whole by the opening (far grazing lamps); 0 width: off
@@ -78,6 +80,7 @@ stages:
       border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis (with a pose: border_pnp); -1: off
       border_side_ratio: 0.5    # ... if that side is at least this fraction of the polygon's longest side
       border_complete_max_frac: 0.15  # a corner cut off by the border is completed (apex of its sides) if it adds <= this of the polygon; 0: off
+      polygon_alt_ratio: 2.0    # a blob whose hypotheses all fail (reproj among them) tries Algorithm 1's last moves within this x the cheapest; 0: off
       border_pnp: true          # frames with a pose: border-cut polygons by the horizontal PnP letting the emitter run on out of view
       border_pnp_long_cuts: false     # ... also for polygons cut along a long side (else rejected, reason border: window panes, 2x slower)
       border_min_inside_frac: 0.5     # ... whose hypotheses need this fraction of the emitter inside the image

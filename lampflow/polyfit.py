@@ -32,6 +32,8 @@ tens to a few hundred points) so every step really takes the cheapest move.
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -77,7 +79,13 @@ def _outer_scores(C: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.nda
     ``I(C, i)`` = intersection of line (C_{i-1}, C_i) with line (C_{i+1}, C_{i+2}).
     Score +inf where the lines are parallel or meet on the wrong side.
     """
-    prev, cur, nxt, nxt2 = np.roll(C, 1, 0), C, np.roll(C, -1, 0), np.roll(C, -2, 0)
+    return _outer_from(np.roll(C, 1, 0), C, np.roll(C, -1, 0), np.roll(C, -2, 0), eps)
+
+
+def _outer_from(prev: np.ndarray, cur: np.ndarray, nxt: np.ndarray, nxt2: np.ndarray,
+                eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_outer_scores` of the vertices ``cur`` given their neighbours (rows of (m, 2) arrays):
+    element-wise, so a subset of vertices gets bit-identical scores (:func:`_reduce`)."""
     d1 = cur - prev            # direction of the incoming edge, continued beyond C_i
     d2 = nxt - nxt2            # direction of the outgoing edge, continued backwards beyond C_{i+1}
     # Solve cur + s·d1 = nxt + t·d2.
@@ -165,28 +173,115 @@ def fit_polygon(points: np.ndarray, k: int, variant: str = "combined", is_cut=No
 
 
 def _reduce(C: np.ndarray, k: int, variant: str) -> np.ndarray:
-    """Algorithm 1's loop: remove the cheapest vertex (inner / outer score) until ``k`` remain."""
-    C = np.asarray(C, float).copy()
-    while len(C) > k:
-        n = len(C)
-        s_in = _inner_scores(C) if variant != "outer" else np.full(n, np.inf)
-        if variant != "inner":
-            s_out, apex = _outer_scores(C)
-        else:
-            s_out, apex = np.full(n, np.inf), C
-        if not np.isfinite(s_out).any() and not np.isfinite(s_in).any():
+    """Algorithm 1's loop: remove the cheapest vertex (inner / outer score) until ``k`` remain.
+
+    Plain Python floats, not numpy: the hulls have ~10–30 vertices, where numpy's per-call
+    overhead (a dozen array calls per step) cost ~0.8 ms per step, 16 % of the stage's time
+    on 20 lab + 20 office frames (cProfile, closing note of issue 10). The scores are those of
+    :func:`_inner_scores` / :func:`_outer_from` computed by the same IEEE operations in the same
+    order (so bit-identical; tests/test_polyfit.py compares with the array version), kept between
+    steps; only the 6 around a move are recomputed. Ties go to the lowest index, as ``np.argmin``.
+    """
+    P = [(float(x), float(y)) for x, y in np.asarray(C, float).reshape(-1, 2)]
+    if len(P) <= k:
+        return np.array(P, float).reshape(-1, 2)
+    inner_on, outer_on = variant != "outer", variant != "inner"
+    inf = math.inf
+    n = len(P)
+    s_in = [_tri_py(P[i], P[(i + 1) % n], P[(i + 2) % n]) if inner_on else inf for i in range(n)]
+    s_out, apex = [inf] * n, list(P)
+    if outer_on:
+        for i in range(n):
+            s_out[i], apex[i] = _outer_py(P[i - 1], P[i], P[(i + 1) % n], P[(i + 2) % n])
+    while len(P) > k:
+        n = len(P)
+        s_in_now = s_in
+        if not any(math.isfinite(v) for v in s_out) and not any(math.isfinite(v) for v in s_in):
             # Outer-only with no convergent edge pair (impossible for a convex
             # polygon with n ≥ 5, whose exterior angles sum to 2π): fall back to an
             # inner move so the loop terminates.
-            s_in = _inner_scores(C)
-        m_in, m_out = int(np.argmin(s_in)), int(np.argmin(s_out))
-        if s_out[m_out] < s_in[m_in]:
-            C[m_out] = apex[m_out]          # G_outer: C_m <- I(C, m)
+            s_in_now = [_tri_py(P[i], P[(i + 1) % n], P[(i + 2) % n]) for i in range(n)]
+        m_in = min(range(n), key=s_in_now.__getitem__)
+        m_out = min(range(n), key=s_out.__getitem__)
+        if s_out[m_out] < s_in_now[m_in]:
+            P[m_out] = apex[m_out]          # G_outer: C_m <- I(C, m)
             m = m_out
         else:
             m = m_in                         # G_inner: C_m <- C_m (unchanged)
-        C = np.delete(C, (m + 1) % n, axis=0)   # RemoveElement(C, m+1)
-    return C
+        r = (m + 1) % n
+        del P[r], s_in[r], s_out[r], apex[r]     # RemoveElement(C, m+1)
+        n -= 1
+        if n <= k:
+            break
+        mm = m if r > m else m - 1          # the moved vertex in the shortened polygon
+        for i in sorted({(mm + d) % n for d in range(-3, 3)}):
+            if inner_on:
+                s_in[i] = _tri_py(P[i], P[(i + 1) % n], P[(i + 2) % n])
+            if outer_on:
+                s_out[i], apex[i] = _outer_py(P[i - 1], P[i], P[(i + 1) % n], P[(i + 2) % n])
+    return np.array(P, float).reshape(-1, 2)
+
+
+def _tri_py(a, b, c) -> float:
+    """:func:`_tri_area` of one triangle, same operations."""
+    return 0.5 * abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+
+def _outer_py(prev, cur, nxt, nxt2, eps: float = 1e-12):
+    """:func:`_outer_from` of one vertex, same operations: ``(score, apex)``."""
+    d1x, d1y = cur[0] - prev[0], cur[1] - prev[1]
+    d2x, d2y = nxt[0] - nxt2[0], nxt[1] - nxt2[1]
+    denom = d1x * (-d2y) - d1y * (-d2x)
+    rx, ry = nxt[0] - cur[0], nxt[1] - cur[1]
+    scale = math.sqrt(d1x * d1x + d1y * d1y) * math.sqrt(d2x * d2x + d2y * d2y)
+    ok = abs(denom) > eps * max(scale, eps)
+    safe = denom if ok else 1.0
+    s = (rx * (-d2y) - ry * (-d2x)) / safe
+    t = (d1x * ry - d1y * rx) / safe
+    if not (ok and s > 0 and t > 0):
+        return math.inf, cur
+    ap = (cur[0] + s * d1x, cur[1] + s * d1y)
+    return _tri_py(cur, ap, nxt), ap
+
+
+def polygon_alternatives(points: np.ndarray, k: int, ratio: float, variant: str = "combined") -> list[np.ndarray]:
+    """The other ``k``-gons of Algorithm 1's last step whose score is within ``ratio`` × the cheapest.
+
+    Not in the paper. Algorithm 1 reduces the hull to ``k + 1`` vertices as usual; its last
+    step then takes the cheapest of the ``2(k + 1)`` moves (inner or outer, per vertex). When
+    a corner of the emitter is missing from the blob (dimmed, or hidden by a lamp in front),
+    the hull is the emitter with that corner cut, and the move that restores it (the outer
+    apex of the two sides next to the cut) can cost about as much as a wrong one (an apex
+    of a long side and the short cut: a spike). Returns the polygons of the other moves
+    with score ≤ ``ratio`` × the minimum, cheapest first (the chosen one,
+    :func:`fit_polygon`'s result, excluded); empty when the hull has ≤ ``k + 1`` … ``k``
+    vertices or nothing is that close. Measured: demo seed 303, frame 15, a model_3 at
+    4 m with its left corner dark: scores 56.8 (chosen; model_3 PnP reprojection 5.4 px)
+    and 58.8 (the apex restoring the corner; 0.06 px).
+    """
+    C = convex_hull(points)
+    if len(C) <= k:
+        return []
+    C = _reduce(C, k + 1, variant)
+    if len(C) != k + 1:
+        return []
+    n = len(C)
+    s_in = _inner_scores(C) if variant != "outer" else np.full(n, np.inf)
+    s_out, apex = _outer_scores(C) if variant != "inner" else (np.full(n, np.inf), C)
+    moves = sorted([(float(s_in[i]), "in", i) for i in range(n) if np.isfinite(s_in[i])]
+                   + [(float(s_out[i]), "out", i) for i in range(n) if np.isfinite(s_out[i])])
+    if not moves:
+        return []
+    best = moves[0][0]
+    out = []
+    for sc, kind, i in moves[1:]:
+        if sc > ratio * best:
+            break
+        Q = C.copy()
+        if kind == "out":
+            Q[i] = apex[i]
+        out.append(np.delete(Q, (i + 1) % n, axis=0))
+    return out
 
 
 def fit_polygon_from_mask(mask: np.ndarray, k: int, variant: str = "combined") -> np.ndarray:

@@ -112,6 +112,27 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    unchanged (0.996): the acute ends of a band 6–10 px wide fade under ``T_U`` too, so Algorithm 1
    cut them square and the PnP of the shortened polygon was off (lab seed 202, 800×600,
    frame 32, model_1 at 6.5 m, 15.7°: 9.3 m and 20° world tilt → 6.40 m, 1.4°).
+   Not in the paper (``core_split``, default on; ``core_split_max_fill`` 0.5): when the
+   frame's ``T_U`` lies below ``peak_min_level`` — the first rise after ``T_L`` is a bump
+   of lit surfaces (lit ceiling panels, a white wall), not the saturation peak — a
+   saturated blob whose core pixels (≥ max(``T_P``, ``peak_min_level``)) cover less than
+   half of it is the lamp plus its lit surroundings. If that blob gets no kept hypothesis,
+   the blobs found by the same steps (opening, contours, merge, louvre cells) on its core
+   pixels alone replace it (:func:`split_by_cores`; their sub-pixel refinement, step 5,
+   uses the core level instead of ``T_U``). The paper's thresholds stay the histogram's;
+   the core level is the one every blob must reach anyway. Why: demo seed 303, frames
+   87–95, model_2 L004 at 2.6 m: ``T_U`` = 147, the lamp's blob was the whole lit panel
+   around it (9440 px², reprojection ≥ 5.7 px for every model), 17 eligible lamp-frames
+   missed. Only when the blob fails: a louvred model_4 is mostly unsaturated too (lit
+   reflector between the blades; tests/test_candidates.py, two model_4 side by side,
+   ``T_U`` = 161) but its ``T_U`` outline is its opening and fits (corner error 0.47 px;
+   split unconditionally, its cells became 6 blobs and 44 px). Measured with
+   benchmarks/candidates.py, demo seed 303, 150 frames, 640×480 + 800×600 (434 eligible
+   lamp-frames): recall 0.908 → 0.947 (the 17 L004 lamp-frames; the same split
+   unconditionally), distractors 108 of 108 rejected before and after. Lab + office, seeds
+   101/202, 640×480 + 800×600 (1498), with ``polygon_alt_ratio`` below: recall 0.9887 →
+   0.9900, distractors rejected 1305 → 1305 of 1311, pooled median corner error of eligible
+   unoccluded lamps 0.828 → 0.828 px (n = 1378).
 5. Algorithm 1 (:func:`lampflow.polyfit.fit_polygon`, combined inner/outer
    scores) with ``k`` = number of emitter corners of each catalogue model.
    Not in the paper (``border_complete_max_frac``, default 0.15; 0 disables): hull
@@ -122,6 +143,19 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    ≤ 11 % of its visible area) — a corner the border cut off. Demo seeds 101/202, 150
    frames, 640×480 + 800×600 (482 eligible lamp-frames), with the thin outline: recall
    0.950 → 0.971, distractors 229 of 229 rejected before and after.
+   Not in the paper (``polygon_alt_ratio``, default 2.0; 0 disables): a blob (not cut by
+   the border) none of whose hypotheses is kept, some failing on reprojection, gets the
+   other polygons of Algorithm 1's last step whose score is within that factor of the
+   cheapest (:func:`lampflow.polyfit.polygon_alternatives`); of those giving a kept
+   hypothesis, the one whose best kept hypothesis has the smallest reprojection error
+   replaces the blob's rows. Why: when a corner of the emitter is missing from the blob
+   (hidden by a lamp in front, or dark), the hull is the emitter with that corner cut, and
+   Algorithm 1's cheapest move can make a spike of a neighbouring corner while the move
+   restoring the hidden one costs nearly as much: demo seed 303, frame 15, model_3 L008 at
+   4 m: scores 56.8 (chosen, reprojection 5.4 px) and 58.8 (0.06 px); frame 10: 54.7
+   (7.0 px) and 88.4 (0.09 px), hence the factor 2. The PnP decides, as it does between
+   correspondences. Demo seed 303 (434): recall 0.947 → 0.965 (8 of the 9 L008
+   lamp-frames), distractors 108 of 108 rejected.
    Not in the paper (``subpixel_corners``, default on): the polygon's corners are
    refined to sub-pixel (:func:`refine_corners`): each side gets a line fitted
    (``cv2.fitLine``, Huber) to the points of the blob's iso-contour
@@ -224,6 +258,25 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    (``world_tilt_deg`` NaN). The engine passes a per-frame stage its frame's row of
    ``frame_poses`` (docs/CONTRACTS.md §2).
 
+Speed (issue 10). cProfile over 20 lab (seed 202) + 20 office (seed 101) frames, 640×480:
+the stage's time went to the PnP and its LM fits (OpenCV's ``solvePnPRefineLM``, the
+horizontal-emitter LM), Algorithm 1 (18 %: numpy calls on hulls of ~10–30 vertices), scipy's
+``least_squares`` wrapper around MINPACK (17 %, of which MINPACK with our residuals 60 %),
+contouring (``contourpy``'s wrapper: ``masked_invalid``, ``meshgrid``), ``np.allclose`` on
+contour ends, pandas table assembly and frame-pose parsing. Made cheaper with the same
+outputs: Algorithm 1's loop in plain floats with its scores kept between steps
+(:func:`lampflow.polyfit._reduce`), MINPACK called directly (:func:`_lm`) with residuals and
+Jacobian computed once per point (:func:`_last_value`), the contour generator built directly
+(:func:`_iso_lines`), the table built column by column, the pose row and ``corners_px``
+strings without pandas / json. The candidate tables are identical before and after
+(``pandas.testing.assert_frame_equal``, exact) on those 40 frames, on 20 lab (101) + 20
+office (202) frames at 800×600 and on demo seed 303 frames 6–15 (both sizes) and 84–97.
+Alternated frame by frame in one process (2 cores shared with other jobs, load ≈ 11):
+640×480 372.8 → 252.4 ms/frame (×0.68), 800×600 186.0 → 132.4 (×0.71); demo seed 303
+frames 84–97 ×0.58, frames 6–15 ×0.72 (640×480) and ×0.84 (800×600; the recessed-emitter fit
+of model_4, scipy's finite-difference LM, is left as it was). What remains is mostly PnP:
+the blob loop is 54 % of the stage, OpenCV's LM refinement alone 9 %.
+
 Angles of a hypothesis, from ``T_C_O = [R | t]`` (camera ← lamp), with
 ``n = R[:, 2]`` the lamp's emission direction (+z_O, towards the floor) in the
 camera frame and ``r = t / |t|`` the viewing ray to the emitter centre:
@@ -301,7 +354,6 @@ t_upper    int     T_U of this frame (grey level); the binary image is smoothed 
 """
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
@@ -314,8 +366,8 @@ from scipy.spatial.transform import Rotation
 from shapely.geometry import MultiPoint, Polygon
 from shapely.geometry import box as shapely_box
 
-from lampflow.polyfit import fit_polygon, refine_polygon_sides, signed_area
-from lampflow.transforms import POSE_COLUMNS, poses_from_table
+from lampflow.polyfit import fit_polygon, polygon_alternatives, refine_polygon_sides, signed_area
+from lampflow.transforms import POSE_COLUMNS
 
 COLUMNS = (["blob_id", "hyp_id", "model_id", "k", "corners_px", "blob_area_px",
             "bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1"] + list(POSE_COLUMNS)
@@ -329,6 +381,8 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "b_lower": 0.015,
     "require_peak": True,
     "peak_min_level": 230,
+    "core_split": True,
+    "core_split_max_fill": 0.5,
     "opening_kernel": 3,
     "thin_max_width_px": 6.0,
     "thin_min_aspect": 4.0,
@@ -348,6 +402,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "border_margin_px": 1.5,
     "border_side_ratio": 0.5,
     "border_complete_max_frac": 0.15,
+    "polygon_alt_ratio": 2.0,
     "border_pnp": True,
     "border_pnp_long_cuts": False,
     "border_min_inside_frac": 0.5,
@@ -525,6 +580,37 @@ def thin_saturated_components(mask: np.ndarray, opened: np.ndarray, peak_mask: n
     return out
 
 
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _iso_lines(z: np.ndarray, level: float) -> list[np.ndarray]:
+    """``contourpy.contour_generator(z=z, line_type=LineType.Separate).lines(level)`` of a
+    finite float64 image, without the wrapper's per-call work.
+
+    The wrapper masks invalid values (``np.ma.masked_invalid``: none here, the crops come
+    from a uint8 frame) and builds the pixel grid by ``np.meshgrid`` on every call; that was
+    ~60 % of the contouring time (cProfile, 20 lab + 20 office frames, closing note of
+    issue 10). This builds the same serial generator with the same arguments (grid cached
+    per crop shape), so the lines are the same.
+    """
+    import contourpy
+    from contourpy.chunk import calc_chunk_sizes
+
+    z = np.asarray(z, np.float64)
+    ny, nx = z.shape
+    grid = _GRIDS.get((ny, nx))
+    if grid is None:
+        grid = np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64))
+        if len(_GRIDS) < 4096:
+            _GRIDS[(ny, nx)] = grid
+    y_chunk, x_chunk = calc_chunk_sizes(None, None, None, ny, nx)
+    cls = contourpy.SerialContourGenerator
+    gen = cls(grid[0], grid[1], z, None, x_chunk_size=x_chunk, y_chunk_size=y_chunk,
+              line_type=contourpy.LineType.Separate, fill_type=cls.default_fill_type,
+              corner_mask=cls.supports_corner_mask(), quad_as_tri=False, z_interp=contourpy.ZInterp.Linear)
+    return gen.lines(float(level))
+
+
 def iso_edge_points(smooth: np.ndarray, level: float, bbox: tuple[int, int, int, int],
                     pad: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel iso-contour of ``smooth`` at ``level`` around a blob, with edge normals.
@@ -535,15 +621,13 @@ def iso_edge_points(smooth: np.ndarray, level: float, bbox: tuple[int, int, int,
     normals (n, 2))``, the normals being the unit image gradient (dark → bright)
     bilinearly sampled at each point (zero where the gradient vanishes).
     """
-    import contourpy
-
     x0, y0, x1, y1 = bbox
     H, W = smooth.shape[:2]
     xa, ya, xb, yb = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, W), min(y1 + pad, H)
     z = np.asarray(smooth[ya:yb, xa:xb], np.float64)
     if z.shape[0] < 2 or z.shape[1] < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    lines = contourpy.contour_generator(z=z, line_type=contourpy.LineType.Separate).lines(float(level))
+    lines = _iso_lines(z, level)
     if not lines:
         return np.zeros((0, 2)), np.zeros((0, 2))
     pts = np.concatenate(lines).astype(np.float64)
@@ -608,7 +692,6 @@ def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray
     then the level joins the crest to a dimmer bright area (a lit housing side, a wall)
     rather than widening it by the blur. Hand-written: OpenCV's contours are pixel-quantised.
     """
-    import contourpy
     from matplotlib.path import Path as MplPath
 
     pts = np.asarray(blob["points"], float)
@@ -627,7 +710,7 @@ def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray
         z = np.asarray(smooth[ya:yb, xa:xb], np.float64)
         if z.shape[0] < 2 or z.shape[1] < 2:
             return None
-        lines = contourpy.contour_generator(z=z, line_type=contourpy.LineType.Separate).lines(float(lev))
+        lines = _iso_lines(z, lev)
         loops, inside, is_open = [], np.zeros(len(centres), bool), False
         for ln in lines:
             ln = np.asarray(ln, float) + (xa, ya)
@@ -636,7 +719,10 @@ def thin_blob_outline(blob: dict[str, Any], smooth: np.ndarray, mask: np.ndarray
             hit = MplPath(ln).contains_points(centres)
             if not hit.any():
                 continue
-            is_open |= not np.allclose(ln[0], ln[-1])
+            # np.allclose(ln[0], ln[-1]) (rtol 1e-5, atol 1e-8) on two floats, written out:
+            # its per-call overhead was 4 % of the stage (cProfile, closing note of issue 10)
+            (ua, va), (ub, vb) = ln[0].tolist(), ln[-1].tolist()
+            is_open |= not (abs(ua - ub) <= 1e-8 + 1e-5 * abs(ub) and abs(va - vb) <= 1e-8 + 1e-5 * abs(vb))
             loops.append(ln)
             inside |= hit
         whole = xa == 0 and ya == 0 and xb == W and yb == H
@@ -675,7 +761,7 @@ def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np
     # boundary pixel centres of the blobs as found (points are their pixel squares' corners)
     centres = [np.asarray(b["points"], float).reshape(-1, 4, 2).mean(1) for b in blobs]
     for i, blob in enumerate(out):
-        if gone[i] or not blob["peak"]:
+        if gone[i] or not blob["peak"] or blob.get("core_split"):
             continue
         loops = thin_blob_outline(blob, smooth, mask, level, f, max_width_px, grow_px, min_aspect=min_aspect)
         if loops is None:
@@ -910,9 +996,66 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
         blobs.append({"points": pts, "n_contours": len(members),
                       "area": float(sum(cv2.contourArea(c) for c in members)),
                       "bbox": (int(x), int(y), int(x + w), int(y + h)),
-                      "peak": bool(g[0])})
+                      "peak": bool(g[0]), "contours": members})
     blobs.sort(key=lambda b: (b["bbox"][1], b["bbox"][0]))
     return blobs
+
+
+def split_by_cores(blobs: list[dict[str, Any]], peak_mask: np.ndarray, core_level: float, max_fill: float,
+                   find_kwargs: dict[str, Any]) -> list[dict[str, Any]]:
+    """Saturated blobs that are mostly not saturated, with the blobs of their saturated cores attached.
+
+    Used when the frame's ``T_U`` lies below ``peak_min_level`` (a bump of lit surfaces in
+    the histogram's region ii: lit ceiling panels, a white wall): the ``T_U`` blob of a
+    lamp is then the lamp plus the lit surface around it, whose outline is not the
+    emitter. A lamp's emitter is saturated, so for a blob whose saturated-core pixels
+    (``peak_mask``, ``≥ max(T_P, peak_min_level)``) cover less than ``max_fill`` of its
+    region, the paper's steps (opening, contours, merge by hull, louvre cells:
+    :func:`find_blobs` with ``find_kwargs``) are run on the core pixels within the region;
+    the resulting blobs are attached as ``core_parts`` (the stage uses them in place of the
+    blob when the blob itself gets no kept hypothesis: a louvred model_4 is mostly
+    unsaturated too — lit reflector between the blades — but its ``T_U`` outline is its
+    opening and fits). Each part carries ``level`` = ``core_level`` (the threshold its
+    outline is at, for the sub-pixel refinement, step 5) and ``core_split`` = True.
+    A blob that is mostly saturated, or whose cores the opening removes entirely
+    (specks), gets none. Returns new dicts, same order.
+    """
+    out = []
+    for b in blobs:
+        members = b.get("contours")
+        if not b["peak"] or members is None:
+            out.append(b)
+            continue
+        x0, y0, x1, y1 = b["bbox"]
+        # the blob's region (its member contours filled), cropped to its box + 1 px of zeros
+        region = np.zeros((y1 - y0 + 2, x1 - x0 + 2), np.uint8)
+        cv2.drawContours(region, [c - np.array([x0 - 1, y0 - 1]) for c in members], -1, 1, cv2.FILLED)
+        core = region & _crop_padded(peak_mask, x0 - 1, y0 - 1, region.shape)
+        n_region = int(region.sum())
+        if n_region == 0 or core.sum() >= max_fill * n_region:
+            out.append(b)
+            continue
+        parts = find_blobs(core * 255, **find_kwargs)
+        for nb in parts:
+            nb["points"] = nb["points"] + (x0 - 1, y0 - 1)
+            bx0, by0, bx1, by1 = nb["bbox"]
+            nb["bbox"] = (bx0 + x0 - 1, by0 + y0 - 1, bx1 + x0 - 1, by1 + y0 - 1)
+            nb["contours"] = [c + np.array([x0 - 1, y0 - 1], dtype=c.dtype) for c in nb["contours"]]
+            nb["level"] = float(core_level)
+            nb["core_split"] = True
+        out.append({**b, "core_parts": parts} if parts else b)
+    return out
+
+
+def _crop_padded(img: np.ndarray, x0: int, y0: int, shape: tuple[int, int]) -> np.ndarray:
+    """``img[y0:y0+h, x0:x0+w] > 0`` as uint8, zero where the window leaves the image."""
+    h, w = shape
+    H, W = img.shape[:2]
+    out = np.zeros((h, w), np.uint8)
+    ya, xa, yb, xb = max(y0, 0), max(x0, 0), min(y0 + h, H), min(x0 + w, W)
+    if yb > ya and xb > xa:
+        out[ya - y0:yb - y0, xa - x0:xb - x0] = np.asarray(img[ya:yb, xa:xb]) > 0
+    return out
 
 
 # --------------------------------------------------------------------------- poses
@@ -1177,11 +1320,51 @@ def solve_horizontal_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray,
         jac = np.concatenate([np.einsum("kab,kb->ka", dP, dX)[..., None], dP], axis=2)
         return uv.reshape(-1, 2), jac.reshape(-1, 4)
 
-    res = least_squares(lambda x: (project(x)[0] - target).ravel(), x0, jac=lambda x: project(x)[1],
-                        method="lm", x_scale=np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), max_nfev=40)
-    T = pose(res.x)
+    project = _last_value(project)      # MINPACK asks for the Jacobian where it last evaluated
+    x = _lm(lambda x: (project(x)[0] - target).ravel(), x0, lambda x: project(x)[1].copy(),
+            np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), 40)
+    T = pose(x)
     rms = reprojection_rms(T, corners_O, corners_px, camera)
-    return (T, rms) if res.x[3] > 0 and rms <= rms0 else (pose(x0), rms0)
+    return (T, rms) if x[3] > 0 and rms <= rms0 else (pose(x0), rms0)
+
+
+def _last_value(f):
+    """``f`` (a pure function of a float array) remembering its last argument and result: MINPACK
+    evaluates the residuals at a point, then the Jacobian at the same point; where both come
+    from one computation (:func:`solve_horizontal_emitter_pose`) it is done once. Same values."""
+    last: list = [None, None]
+
+    def g(x):
+        key = np.asarray(x, float).tobytes()
+        if last[0] != key:
+            last[0], last[1] = key, f(x)
+        return last[1]
+    return g
+
+
+def _lm(fun, x0: np.ndarray, jac, x_scale: np.ndarray, max_nfev: int) -> np.ndarray:
+    """``scipy.optimize.least_squares(fun, x0, jac=jac, method="lm", x_scale=x_scale,
+    max_nfev=max_nfev).x``, bit for bit, without its wrapper.
+
+    ``least_squares(method="lm")`` hands MINPACK's ``lmder`` (``ftol = xtol = gtol = 1e-8``,
+    ``factor = 100``, ``diag = 1 / x_scale``) the residuals and Jacobian through its
+    ``VectorFunction`` bookkeeping, and evaluates both once more at the start and the end;
+    for these 4-parameter fits (tens per frame) that overhead was about twice the
+    minimisation (cProfile, 20 lab + 20 office frames: 3.7 s in ``least_squares`` of which
+    2.3 s in ``lmder``). The same MINPACK call (scipy's private ``_minpack._lmder``, as
+    ``least_squares`` and ``leastsq`` use it) with the same arguments returns the same
+    ``x`` (tests/test_candidates.py checks it against ``least_squares``).
+    """
+    from scipy.optimize import _minpack
+
+    x0 = np.atleast_1d(np.asarray(x0, float)).astype(float)
+    f0 = np.atleast_1d(fun(x0))
+    if not np.all(np.isfinite(f0)):
+        raise ValueError("Residuals are not finite in the initial point.")
+    x, _, _ = _minpack._lmder(lambda x: np.atleast_1d(fun(x)), lambda x: np.atleast_2d(jac(x)), x0.copy(), (),
+                              True, False, 1e-8, 1e-8, 1e-8, int(max_nfev), 100.0,
+                              1.0 / np.asarray(x_scale, float))
+    return x
 
 
 def _horizontal_pose(R_C_W: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -1244,8 +1427,10 @@ def _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, cut, margin_px):
                 jr.append(np.zeros(4))
         return np.asarray(r), np.asarray(jr)
 
+    fun_jac = _last_value(fun_jac)      # MINPACK asks for the Jacobian where it last evaluated
+
     def res(x):
-        return fun_jac(x)[0]
+        return fun_jac(x)[0].copy()
 
     # start: the closed form on every corner (the cut ones short of the emitter), as for whole polygons
     g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C, refine_below_px=-1.0)
@@ -1256,12 +1441,11 @@ def _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, cut, margin_px):
     xO_W = R_W_C @ T0[:3, 0]
     x0 = np.array([math.atan2(xO_W[1], xO_W[0]), t_W[0], t_W[1], t_W[2]])
     h = max(abs(x0[3]), 0.1)
-    sol = least_squares(res, x0, jac=lambda x: fun_jac(x)[1], method="lm",
-                        x_scale=np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), max_nfev=60)
-    if not sol.x[3] > 0:
+    x = _lm(res, x0, lambda x: fun_jac(x)[1].copy(), np.array([0.1, 0.1 * h, 0.1 * h, 0.1 * h]), 60)
+    if not x[3] > 0:
         return None
-    T = _horizontal_pose(R_C_W, sol.x)
-    return T, float(np.sqrt(np.sum(res(sol.x) ** 2) / k))
+    T = _horizontal_pose(R_C_W, x)
+    return T, float(np.sqrt(np.sum(res(x) ** 2) / k))
 
 
 def filter_reasons(distance: float, roll: float, tilt: float, reproj: float, tz: float,
@@ -1301,13 +1485,18 @@ def camera_rotation_in_world(frame_poses, extrinsic=None) -> np.ndarray | None:
     if frame_poses is None:
         return None
     if isinstance(frame_poses, pd.DataFrame):
-        rows = frame_poses.dropna(subset=list(POSE_COLUMNS))
-        if not len(rows):
+        # numpy, not dropna / drop_duplicates / poses_from_table on the 1-row table: the same
+        # values at ~1/20 of the pandas overhead (closing note of issue 10)
+        tq = frame_poses[list(POSE_COLUMNS)].to_numpy(float)
+        tq = tq[~np.isnan(tq).any(axis=1)]
+        if not len(tq):
             return None
-        if len(rows) > 1 and rows[list(POSE_COLUMNS)].drop_duplicates().shape[0] > 1:
+        if len(tq) > 1 and len(np.unique(tq, axis=0)) > 1:
             raise ValueError("candidates: frame_poses must hold this frame's pose only "
-                             f"({len(rows)} different rows given)")
-        T_W_D = poses_from_table(rows.iloc[:1])[0]
+                             f"({len(tq)} different rows given)")
+        T_W_D = np.eye(4)
+        T_W_D[:3, :3] = Rotation.from_quat(tq[:1, 3:7]).as_matrix()[0]
+        T_W_D[:3, 3] = tq[0, :3]
     else:
         T_W_D = np.asarray(frame_poses, float).reshape(4, 4)
         if not np.all(np.isfinite(T_W_D)):
@@ -1457,7 +1646,11 @@ def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.n
 
 # --------------------------------------------------------------------------- stage
 def _corners_json(p: np.ndarray) -> str:
-    return json.dumps([[round(float(u), 3), round(float(v), 3)] for u, v in np.asarray(p).reshape(-1, 2)])
+    # json.dumps' own format (float repr, ", " separators) written out: ~4× faster, same string
+    def f(x: float) -> str:
+        x = round(x, 3)
+        return repr(x) if math.isfinite(x) else ("NaN" if x != x else ("Infinity" if x > 0 else "-Infinity"))
+    return "[" + ", ".join(f"[{f(u)}, {f(v)}]" for u, v in np.asarray(p, float).reshape(-1, 2).tolist()) + "]"
 
 
 def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, Any],
@@ -1482,7 +1675,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     ``{"candidates": DataFrame}`` with the columns of the module docstring.
     """
     p = {**DEFAULT_PARAMS, **(params or {})}
-    mask, peak, t_lower, t_upper, _ = bright_mask(frame, int(p["box_kernel"]), int(p["hist_smooth"]),
+    mask, peak, t_lower, t_upper, t_peak = bright_mask(frame, int(p["box_kernel"]), int(p["hist_smooth"]),
                                                   float(p["b_upper"]), float(p["b_lower"]),
                                                   int(p["peak_min_level"]))
     louvre = None if not p["louvre_merge"] else {
@@ -1492,6 +1685,15 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     blobs = find_blobs(mask, int(p["opening_kernel"]), float(p["merge_distance_px"]),
                        peak if p["require_peak"] else None, float(p["thin_max_width_px"]),
                        float(p["thin_min_aspect"]), float(p["min_blob_area_px"]), louvre)
+    core_level = max(t_peak, int(p["peak_min_level"]))
+    if p["core_split"] and p["require_peak"] and t_upper < int(p["peak_min_level"]):
+        # T_U in a bump of lit surfaces: blobs mostly unsaturated get their cores as alternatives
+        blobs = split_by_cores(blobs, peak, core_level - 0.5, float(p["core_split_max_fill"]),
+                               {"opening_kernel": int(p["opening_kernel"]),
+                                "merge_distance_px": float(p["merge_distance_px"]),
+                                "thin_max_width_px": float(p["thin_max_width_px"]),
+                                "thin_min_aspect": float(p["thin_min_aspect"]),
+                                "thin_min_area_px": float(p["min_blob_area_px"]), "louvre": louvre})
     H, W = np.shape(frame)[:2]
     smooth = (box_smooth(frame, int(p["box_kernel"]))
               if p["subpixel_corners"] or p["thin_outline_max_width_px"] > 0 else None)
@@ -1512,21 +1714,22 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
         on_border, cut_frac = None, 0.0
 
     cut_pnp = R_W_C is not None and bool(p["border_pnp"]) and p["border_margin_px"] >= 0
+    alt_ratio = float(p["polygon_alt_ratio"])
     models = list(catalogue.models.values())
     model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
     recess = {m.id: _recess_cached(m) if p["recessed_emitters"] else 0.0 for m in models}
     model_shifts = {m.id: correspondence_shifts(m, model_k[m.id]) for m in models}
     ks = sorted({k for k in model_k.values() if k >= 4})
-    rows: list[dict[str, Any]] = []
     nan_pose = {c: float("nan") for c in POSE_COLUMNS}
-    hyp_id = 0
-    for blob_id, blob in enumerate(blobs):
+    def blob_rows(blob: dict[str, Any]) -> list[dict[str, Any]]:
+        """The rows of one blob (without ``blob_id`` / ``hyp_id``): blob-only, or its hypotheses."""
+        rows: list[dict[str, Any]] = []
         x0, y0, x1, y1 = blob["bbox"]
-        base = {"blob_id": blob_id, "blob_area_px": blob["area"], "bbox_x0": x0, "bbox_y0": y0,
+        base = {"blob_area_px": blob["area"], "bbox_x0": x0, "bbox_y0": y0,
                 "bbox_x1": x1, "bbox_y1": y1, "t_lower": t_lower, "t_upper": t_upper}
 
         def blob_only(reason: str, poly: np.ndarray, k: int = 0) -> None:
-            rows.append({**base, "hyp_id": -1, "model_id": "", "k": k,
+            rows.append({**base, "model_id": "", "k": k,
                          "corners_px": _corners_json(poly), **nan_pose,
                          "distance_m": float("nan"), "roll_deg": float("nan"),
                          "tilt_deg": float("nan"), "world_tilt_deg": float("nan"), "reproj_px": float("nan"),
@@ -1534,16 +1737,18 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
 
         if not ks:
             blob_only("no_model", fit_polygon(blob["points"], 3) if len(blob["points"]) >= 3 else blob["points"])
-            continue
+            return rows
         if blob["area"] < p["min_blob_area_px"]:
             blob_only("area", fit_polygon(blob["points"], ks[0]) if len(blob["points"]) >= 3 else blob["points"])
-            continue
+            return rows
         if not blob["peak"]:
             blob_only("no_peak", order_like_emitter(fit_polygon(blob["points"], ks[0])), ks[0])
-            continue
+            return rows
+        level = blob.get("level", t_upper - 0.5)     # the threshold the blob's outline is at
         polys = {k: order_like_emitter(refine_corners(fit_polygon(blob["points"], k, is_cut=on_border,
                                                                   max_cut_frac=cut_frac), smooth,
-                                                      t_upper - 0.5, blob["bbox"], p)) for k in ks}
+                                                      level, blob["bbox"], p))
+                 for k in ks}
         # corners where the image border cuts the blob: with a frame pose, solved by the
         # horizontal-emitter PnP that lets the emitter run on beyond the border
         cuts = ({k: border_cut_corners(polys[k], W, H, float(p["border_margin_px"])) for k in polys}
@@ -1552,93 +1757,141 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                                                                 float(p["border_side_ratio"])):
             if not (cut_pnp and p["border_pnp_long_cuts"] and cuts[ks[0]].any()):
                 blob_only("border", polys[ks[0]], len(polys[ks[0]]))
-                continue
-        n_before = len(rows)
-        p_blob = p
-        if p["max_reproj_rel"] > 0:     # reprojection tolerance growing with the polygon's size
-            q = polys[ks[0]]
-            longest = float(np.max(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
-            p_blob = {**p, "max_reproj_px": max(float(p["max_reproj_px"]), float(p["max_reproj_rel"]) * longest)}
-        solved: dict[tuple, tuple] = {}     # models with identical emitters share their PnP
-        for model in models:
-            k = model_k[model.id]
-            if k not in polys or len(polys[k]) != k:
-                continue
-            corners_O = np.asarray(model.emitter_corners, float)
-            # the lit-outline fit only on blobs that are louvre chains (several cells): a
-            # single-contour blob is a flush emitter or a recessed one seen too far away
-            # to split, fitted as the opening (it costs ~8 ms per pose, ×4 per blob)
-            rec = recess[model.id] if blob.get("n_contours", 1) >= int(p["recess_min_cells"]) else 0.0
-            cut_k = cuts[k] if k in cuts and cuts[k].any() else None
-            if cut_k is not None:
-                rec = 0.0
-            for s in model_shifts[model.id]:
-                img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
-                cache_key = (corners_O.tobytes(), rec, s)
-                if cache_key not in solved:
-                    # Of the pose solutions of this correspondence keep the one that
-                    # passes the filters, else the one closest to the image.
-                    best = None
-                    if cut_k is not None:   # cut by the border: the horizontal-emitter fit only
-                        g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
-                                                          cut=np.roll(cut_k, -s),
-                                                          margin_px=float(p["border_margin_px"]))
-                        sols = [g] if g is not None else []
-                    else:
-                        sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
-                    if rec > 0:     # the polygon is the lit outline behind the opening: fit that
-                        # (not from a pose whose opening is far off: a wrong correspondence or shape)
-                        tol = 10.0 * float(p_blob["max_reproj_px"])
-                        sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
-                                if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
-                    gravity = R_W_C is not None and p["gravity_pnp"] and cut_k is None
-                    while sols:
-                        for T, reproj in sols:
-                            if not np.all(np.isfinite(T)):
-                                continue
-                            dist, roll, tilt = pose_angles(T)
-                            wtilt = world_tilt_deg(T, R_W_C)
-                            reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p_blob, off_axis_deg(T),
-                                                     wtilt)
-                            if cut_k is not None and inside_fraction(T, corners_O, camera) \
-                                    < float(p["border_min_inside_frac"]):
-                                reasons.append("border_cut")
-                            key = (bool(reasons), reproj)
-                            if best is None or key < best[0]:
-                                best = (key, T, reproj, dist, roll, tilt, wtilt, reasons)
-                        sols = []
-                        # no unconstrained pose passes: try the emitter horizontal (needs the frame's pose);
-                        # not when even the 6-DOF fit misses the reprojection tolerance: the 4-DOF one
-                        # cannot fit better (saves most calls on window panes)
-                        if (gravity and (best is None or best[0][0])
-                                and (best is None or best[2] <= float(p_blob["max_reproj_px"]))):
-                            gravity = False
-                            g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
-                                                              4.0 * float(p_blob["max_reproj_px"]))
-                            if g is not None and rec > 0:
-                                g = refine_recessed_pose(g[0], corners_O, img, rec, camera) or g
-                            sols = [g] if g is not None else []
-                    solved[cache_key] = best
-                best = solved[cache_key]
-                if best is None:
+                return rows
+
+        def solve_blob(polys, cuts) -> list[dict[str, Any]]:
+            """Hypothesis rows (no ``hyp_id`` yet) of this blob for its fitted polygons ``polys``."""
+            out: list[dict[str, Any]] = []
+            p_blob = p
+            if p["max_reproj_rel"] > 0:     # reprojection tolerance growing with the polygon's size
+                q = polys[ks[0]]
+                longest = float(np.max(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
+                p_blob = {**p, "max_reproj_px": max(float(p["max_reproj_px"]), float(p["max_reproj_rel"]) * longest)}
+            solved: dict[tuple, tuple] = {}     # models with identical emitters share their PnP
+            for model in models:
+                k = model_k[model.id]
+                if k not in polys or len(polys[k]) != k:
                     continue
-                _, T, reproj, dist, roll, tilt, wtilt, reasons = best
-                # a recessed emitter's row gives its opening as the pose projects it, not the lit outline
-                corners = camera.project(T, corners_O) if rec > 0 else img
-                rows.append({**base, "hyp_id": hyp_id, "model_id": model.id, "k": k,
-                             "corners_px": _corners_json(corners), "_T": T,
-                             "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt, "world_tilt_deg": wtilt,
-                             "reproj_px": reproj, "kept": not reasons, "reason": ";".join(reasons)})
-                hyp_id += 1
-        if len(rows) == n_before:
+                corners_O = np.asarray(model.emitter_corners, float)
+                # the lit-outline fit only on blobs that are louvre chains (several cells): a
+                # single-contour blob is a flush emitter or a recessed one seen too far away
+                # to split, fitted as the opening (it costs ~8 ms per pose, ×4 per blob)
+                rec = recess[model.id] if blob.get("n_contours", 1) >= int(p["recess_min_cells"]) else 0.0
+                cut_k = cuts[k] if k in cuts and cuts[k].any() else None
+                if cut_k is not None:
+                    rec = 0.0
+                for s in model_shifts[model.id]:
+                    img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
+                    cache_key = (corners_O.tobytes(), rec, s)
+                    if cache_key not in solved:
+                        # Of the pose solutions of this correspondence keep the one that
+                        # passes the filters, else the one closest to the image.
+                        best = None
+                        if cut_k is not None:   # cut by the border: the horizontal-emitter fit only
+                            g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
+                                                              cut=np.roll(cut_k, -s),
+                                                              margin_px=float(p["border_margin_px"]))
+                            sols = [g] if g is not None else []
+                        else:
+                            sols = solve_emitter_poses(corners_O, img, camera, str(p["pnp_method"]))
+                        if rec > 0:     # the polygon is the lit outline behind the opening: fit that
+                            # (not from a pose whose opening is far off: a wrong correspondence or shape)
+                            tol = 10.0 * float(p_blob["max_reproj_px"])
+                            sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
+                                    if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
+                        gravity = R_W_C is not None and p["gravity_pnp"] and cut_k is None
+                        while sols:
+                            for T, reproj in sols:
+                                if not np.all(np.isfinite(T)):
+                                    continue
+                                dist, roll, tilt = pose_angles(T)
+                                wtilt = world_tilt_deg(T, R_W_C)
+                                reasons = filter_reasons(dist, roll, tilt, reproj, T[2, 3], p_blob, off_axis_deg(T),
+                                                         wtilt)
+                                if cut_k is not None and inside_fraction(T, corners_O, camera) \
+                                        < float(p["border_min_inside_frac"]):
+                                    reasons.append("border_cut")
+                                key = (bool(reasons), reproj)
+                                if best is None or key < best[0]:
+                                    best = (key, T, reproj, dist, roll, tilt, wtilt, reasons)
+                            sols = []
+                            # no unconstrained pose passes: try the emitter horizontal (needs the frame's pose);
+                            # not when even the 6-DOF fit misses the reprojection tolerance: the 4-DOF one
+                            # cannot fit better (saves most calls on window panes)
+                            if (gravity and (best is None or best[0][0])
+                                    and (best is None or best[2] <= float(p_blob["max_reproj_px"]))):
+                                gravity = False
+                                g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
+                                                                  4.0 * float(p_blob["max_reproj_px"]))
+                                if g is not None and rec > 0:
+                                    g = refine_recessed_pose(g[0], corners_O, img, rec, camera) or g
+                                sols = [g] if g is not None else []
+                        solved[cache_key] = best
+                    best = solved[cache_key]
+                    if best is None:
+                        continue
+                    _, T, reproj, dist, roll, tilt, wtilt, reasons = best
+                    # a recessed emitter's row gives its opening as the pose projects it, not the lit outline
+                    corners = camera.project(T, corners_O) if rec > 0 else img
+                    out.append({**base, "model_id": model.id, "k": k,
+                                 "corners_px": _corners_json(corners), "_T": T,
+                                 "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt, "world_tilt_deg": wtilt,
+                                 "reproj_px": reproj, "kept": not reasons, "reason": ";".join(reasons)})
+            return out
+
+        hyps = solve_blob(polys, cuts)
+        if (alt_ratio > 0 and hyps and not any(h["kept"] for h in hyps)
+                and any("reproj" in h["reason"] for h in hyps) and not any(c.any() for c in cuts.values())):
+            # no hypothesis passes and some fail on reprojection: the polygon may not be the emitter;
+            # Algorithm 1's near-tied last moves give the other polygons (step 5, polygon_alt_ratio)
+            # of those that give a kept hypothesis, the one whose best kept hypothesis fits best
+            alts = {k: polygon_alternatives(blob["points"], k, alt_ratio) for k in ks}
+            best_alt = None
+            for j in range(max((len(a) for a in alts.values()), default=0)):
+                polys_j = {k: order_like_emitter(refine_corners(a[j], smooth, level, blob["bbox"], p))
+                           if j < len(a) else polys[k] for k, a in alts.items()}
+                hyps_j = solve_blob(polys_j, {})
+                fit_j = min((h["reproj_px"] for h in hyps_j if h["kept"]), default=np.inf)
+                if np.isfinite(fit_j) and (best_alt is None or fit_j < best_alt[0]):
+                    best_alt = (fit_j, hyps_j)
+            if best_alt is not None:
+                hyps = best_alt[1]
+        rows.extend(hyps)
+        if not hyps:
             hull_poly = polys[ks[0]]
             blob_only("hull", hull_poly, len(hull_poly))
+        return rows
+
+    per_blob = []
+    for blob in blobs:
+        b_rows = blob_rows(blob)
+        parts = blob.get("core_parts")
+        if parts and not any(r["kept"] for r in b_rows):
+            # no hypothesis of the lamp-plus-lit-surface blob passes: its saturated cores
+            # are the blobs instead (split_by_cores)
+            per_blob += [(part, blob_rows(part)) for part in parts]
+        else:
+            per_blob.append((blob, b_rows))
+    per_blob.sort(key=lambda t: (t[0]["bbox"][1], t[0]["bbox"][0]))     # stable: find_blobs' order
+    rows: list[dict[str, Any]] = []
+    hyp_id = 0
+    for blob_id, (_, b_rows) in enumerate(per_blob):
+        for r in b_rows:
+            if r["model_id"]:
+                rows.append({**r, "blob_id": blob_id, "hyp_id": hyp_id})
+                hyp_id += 1
+            else:
+                rows.append({**r, "blob_id": blob_id, "hyp_id": -1})
 
     _fill_pose_columns(rows)
-    df = pd.DataFrame(rows, columns=COLUMNS)
-    if df.empty:
+    if not rows:
         df = pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
-    return {"candidates": df.astype({c: _dtype(c) for c in COLUMNS})}
+        return {"candidates": df.astype({c: _dtype(c) for c in COLUMNS})}
+    # column by column with the final dtypes: the same table as DataFrame(rows).astype(...),
+    # without pandas inferring object columns first (~8 ms/frame; closing note of issue 10)
+    df = pd.DataFrame({c: (np.array([r[c] for r in rows], dtype=_dtype(c)) if _dtype(c) != "str"
+                           else pd.Series([r[c] for r in rows], dtype=object).astype("str")) for c in COLUMNS})
+    return {"candidates": df}
 
 
 def _fill_pose_columns(rows: list[dict[str, Any]]) -> None:

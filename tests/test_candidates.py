@@ -751,3 +751,101 @@ def test_lamp_cut_by_the_border_is_found_with_its_pose(catalogue):
 def fit_polygon_like_stage(points):
     from lampflow.polyfit import fit_polygon
     return order_like_emitter(fit_polygon(points, 4))
+
+
+def _cover(poly, shape=(480, 640), s=4):
+    """Anti-aliased coverage (0…1) of a polygon (px), 4×4 supersampled as :func:`render_exposed`."""
+    cov = np.zeros((shape[0] * s, shape[1] * s), np.float32)
+    cv2.fillPoly(cov, [np.round((np.asarray(poly) * s + (s - 1) / 2) * 16).astype(np.int32)], 1.0,
+                 cv2.LINE_AA, shift=4)
+    return cv2.resize(cov, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+
+
+def test_lamp_in_a_lit_ceiling_panel_is_split_from_it(catalogue):
+    # demo seed 303 frames 87-95: lit ceiling panels (grey 150-220, spread over many levels)
+    # put a bump in region ii, T_U falls to ~147 and the lamp's blob was the whole panel
+    from lampflow.stages.candidates import bright_mask
+    model = catalogue["model_2"]
+    T_W_C = camera_pose(30)
+    T_W_O = lamp_pose(0.2, 2.4, 1.1, yaw_deg=10)
+    T_C_O, uv = project_lamp(model, T_W_C, T_W_O)
+    panel_O = np.array([[-0.8, -0.45, 0], [0.8, -0.45, 0], [0.8, 0.45, 0], [-0.8, 0.45, 0]])
+    panel = CAM.project(invert(T_W_C) @ T_W_O, panel_O)        # a 1.6 × 0.9 m panel around the lamp
+    shade = 75 + 70 * np.linspace(0, 1, 640)[None, :]           # lit unevenly: 145-215 over the frame
+    img = np.random.default_rng(0).normal(70, 8, (480, 640)) + shade * _cover(panel) + 600 * _cover(uv)
+    frame = np.clip(cv2.GaussianBlur(img, (0, 0), 1.0), 0, 255).astype(np.uint8)
+    _, _, _, t_upper, t_peak = bright_mask(frame, 3, 11, 1.0, 0.015, 230)
+    assert t_upper < 200 and t_peak >= 245
+
+    def lamp_rows(params):
+        return detect_candidates(frame, CAM, catalogue, {**DEFAULT_PARAMS, **params}, T_W_C)["candidates"]
+
+    old = lamp_rows({"core_split": False})
+    assert old["blob_area_px"].max() > 10 * Polygon(uv).area        # the panel and the lamp, one blob
+    assert not (old["kept"] & (old["model_id"] == "model_2")).any()
+    df = lamp_rows({})
+    assert df["blob_area_px"].max() < 1.2 * Polygon(uv).area
+    kept = df[df["kept"]]
+    assert len(kept) == 1 and kept["model_id"].iloc[0] == "model_2"
+    T = pose_from_row(kept.iloc[0])
+    assert np.linalg.norm(T[:3, 3] - T_C_O[:3, 3]) < 0.05 * np.linalg.norm(T_C_O[:3, 3])
+    assert corner_error_px(np.asarray(json.loads(kept["corners_px"].iloc[0])), uv, [[0, 1, 2, 3], [2, 3, 0, 1]]) < 2.5
+
+
+def test_lamp_with_a_hidden_corner_gets_the_polygon_that_fits(catalogue):
+    # demo seed 303 frames 8-15: a model_3 at 4 m whose side corner is hidden; Algorithm 1's
+    # cheapest last move makes a spike of another corner and no PnP pose fits (5-7 px)
+    from shapely.geometry import box as sbox
+    model = catalogue["model_3"]
+    T_W_C = camera_pose(15)
+    el, d = np.radians(18.5), 4.0
+    T_C_O, uv = project_lamp(model, T_W_C, lamp_pose(0.0, d * np.cos(el), d * np.sin(el), yaw_deg=55))
+    P = Polygon(uv)
+    x0, _, x1, _ = P.bounds
+    seen = P.intersection(sbox(x0 + 0.2 * (x1 - x0), -1e3, 1e4, 1e4))     # an occluder's edge cuts the left corner
+    assert 0.9 < seen.area / P.area < 0.95                                 # eligible: ≥ 90 % visible
+    _, uv_near = project_lamp(catalogue["model_1"], T_W_C, lamp_pose(0.3, 2.0, 1.0))
+    frame = render_exposed([np.asarray(seen.exterior.coords)[:-1], uv_near])
+
+    def own(params):
+        df = detect_candidates(frame, CAM, catalogue, {**DEFAULT_PARAMS, **params}, T_W_C)["candidates"]
+        return df[(df["bbox_x0"] < uv[:, 0].max()) & (df["bbox_x1"] > uv[:, 0].min())
+                  & (df["bbox_y0"] < uv[:, 1].max()) & (df["bbox_y1"] > uv[:, 1].min())]
+
+    old = own({"polygon_alt_ratio": 0.0})
+    assert not old["kept"].any() and old["reason"].str.contains("reproj").any()
+    rows = own({})
+    kept = rows[rows["kept"] & (rows["model_id"] == "model_3")]
+    assert len(kept) == 1
+    T = pose_from_row(kept.iloc[0])
+    assert np.linalg.norm(T[:3, 3] - T_C_O[:3, 3]) < 0.05 * np.linalg.norm(T_C_O[:3, 3])
+    corners = np.asarray(json.loads(kept["corners_px"].iloc[0]))
+    assert corner_error_px(corners, uv, [[0, 1, 2, 3], [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2]]) < 1.5
+
+
+def test_fast_paths_equal_the_library_calls(catalogue):
+    # issue 10: the stage's shortcuts must give the same numbers as the calls they replace
+    import contourpy
+    from scipy.optimize import least_squares
+    from lampflow.stages.candidates import _corners_json, _iso_lines, _lm, solve_horizontal_emitter_pose
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        p = rng.normal(size=(4, 2)) * 10.0 ** rng.integers(-2, 4)
+        assert _corners_json(p) == json.dumps([[round(float(u), 3), round(float(v), 3)] for u, v in p])
+    z = cv2.GaussianBlur(rng.uniform(0, 255, (40, 60)), (0, 0), 2.0)
+    a = _iso_lines(z, 128.0)
+    b = contourpy.contour_generator(z=z, line_type=contourpy.LineType.Separate).lines(128.0)
+    assert len(a) == len(b) > 0 and all(np.array_equal(u, v) for u, v in zip(a, b))
+    # the horizontal-emitter LM on a noisy grazing model_1 (its residuals and Jacobian)
+    model = catalogue["model_1"]
+    T_W_C = camera_pose(10)
+    _, uv = project_lamp(model, T_W_C, lamp_pose(0.5, 8.0, 1.6, yaw_deg=30))
+    uv = uv + rng.normal(0, 0.5, uv.shape)
+    fun = lambda x: np.array([x[0] - 1.0, 10 * (x[1] - x[0] ** 2), x[2] * x[3] - 0.5, np.sin(x[3])])  # noqa: E731
+    jac = lambda x: np.array([[1, 0, 0, 0], [-20 * x[0], 10, 0, 0], [0, 0, x[3], x[2]],  # noqa: E731
+                              [0, 0, 0, np.cos(x[3])]], float)
+    x0, sc = np.array([-1.2, 1.0, 0.3, 0.7]), np.array([0.1, 0.5, 0.5, 0.5])
+    ref = least_squares(fun, x0, jac=jac, method="lm", x_scale=sc, max_nfev=40).x
+    assert np.array_equal(_lm(fun, x0, jac, sc, 40), ref)
+    T, rms = solve_horizontal_emitter_pose(model.emitter_corners, uv, CAM, T_W_C[:3, :3])
+    assert np.isfinite(rms) and rms < 2.0

@@ -143,3 +143,62 @@ def test_cut_across_the_sides_is_not_completed():
     out = extend_cut_edges(hull, on_cut)
     assert len(out) == len(hull) and np.allclose(out, hull)    # parallel neighbours: nothing to extend to
     assert sum(on_cut(out[i], out[(i + 1) % len(out)]) for i in range(len(out))) == 1
+
+
+def _reduce_by_arrays(C, k, variant):
+    """Algorithm 1's loop with every score recomputed by the array functions at each step
+    (the implementation before issue 10), for comparison."""
+    from lampflow.polyfit import _inner_scores
+    C = np.asarray(C, float).copy()
+    while len(C) > k:
+        n = len(C)
+        s_in = _inner_scores(C) if variant != "outer" else np.full(n, np.inf)
+        s_out, apex = _outer_scores(C) if variant != "inner" else (np.full(n, np.inf), C)
+        if not np.isfinite(s_out).any() and not np.isfinite(s_in).any():
+            s_in = _inner_scores(C)
+        m_in, m_out = int(np.argmin(s_in)), int(np.argmin(s_out))
+        if s_out[m_out] < s_in[m_in]:
+            C[m_out] = apex[m_out]
+            m = m_out
+        else:
+            m = m_in
+        C = np.delete(C, (m + 1) % n, axis=0)
+    return C
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_incremental_reduce_takes_the_same_moves(seed):
+    from lampflow.polyfit import _reduce
+    rng = np.random.default_rng(seed)
+    for trial in range(150):
+        m = int(rng.integers(5, 300))
+        if trial % 3 == 0:
+            pts = rng.normal(size=(m, 2)) * rng.uniform(1, 50, 2)
+        elif trial % 3 == 1:        # a thin band's sub-pixel outline
+            t = rng.uniform(0, 2 * np.pi, m)
+            pts = np.c_[np.cos(t), np.sin(t)] * [40, 3] + rng.normal(scale=0.3, size=(m, 2))
+        else:                       # pixel corners: many ties
+            pts = np.round(rng.uniform(0, 30, size=(m, 2)) @ rng.normal(size=(2, 2)) * 2) / 2
+        C = convex_hull(pts)
+        for k in (3, 4, 6):
+            for v in ("combined", "inner", "outer"):
+                assert np.array_equal(_reduce(C, k, v), _reduce_by_arrays(C, k, v))
+
+
+def test_alternatives_hold_the_corner_a_cut_removed():
+    from lampflow.polyfit import polygon_alternatives
+    # an oblique square (demo seed 303, frame 15: model_3 at 4 m, ground truth `quad`) whose left
+    # corner is dark; `seen` is Algorithm 1's 5-gon of that blob's hull (stages/candidates.py)
+    quad = np.array([[189.8, 413.2], [218.9, 425.1], [251.1, 417.2], [222.8, 404.5]])
+    seen = np.array([[253.0, 417.9], [219.1, 426.3], [199.1, 417.4], [205.6, 408.7], [222.1, 404.6]])
+    best = fit_polygon(seen, 4)
+
+    def err(p):         # mean distance of the true corners to the nearest fitted ones
+        return float(np.mean(np.min(np.linalg.norm(quad[:, None] - p[None], axis=2), axis=1)))
+
+    alts = polygon_alternatives(seen, 4, 2.0)
+    assert err(best) > 3.0                              # the cheapest move makes a spike of the top corner
+    assert alts and min(err(a) for a in alts) < 1.5     # a near-tied one restores the hidden corner
+    assert all(len(a) == 4 for a in alts)
+    assert polygon_alternatives(seen, 4, 1.0) == []     # ratio 1: only exact ties
+    assert polygon_alternatives(quad, 4, 2.0) == []     # nothing to choose for a whole quadrangle
