@@ -141,12 +141,18 @@ stages:
       selection: parquet
     params:
       view_neighbours: 4        # template views nearest the PnP line of sight evaluated per hypothesis
-      search_radius_px: 6       # px, image translations searched around each template pose
+      search_radius_px: 0       # px, image translations searched around each template pose (FDCM: 6; 0 = none: see pnp_prior)
       search_step_px: 2         # px, translation grid step (FDCM: 2)
       depth_search_frac: 0.1    # PnP distance searched within +-this fraction ...
-      depth_search_steps: 2     # ... in this many steps each way (0: PnP distance only)
+      depth_search_steps: 0     # ... in this many steps each way (0: PnP distance only; was 2: see pnp_prior)
       backward_weight: 0.5      # cost = (1-w) FDCM + w image->template cost; 0 = FDCM only (measured: stages/selection.py)
       backward_region_px: 3.0   # px around the projected template whose image segments the backward cost charges
+      pnp_prior: 0.03           # cost per px the emitter corners move off the PnP pose's image (0 = off). With the search on, FDCM moved starts
+                                # from PnP's 3.7/9.0 cm to 14.2/15.2 cm (demo/lab median); 0.03 keeps PnP (99.5 %), = search off: demo ids
+                                # <=10 m/>=10 deg 262/264 -> 270/270, pose <=5 m 3.48 -> 3.44 cm; lab 260/268 -> 263/271, 7.17 -> 3.71 cm; 0.64x time
+      borrow_starts: twins      # none | twins (a model with the same emitter polygon as one with a hypothesis is started from that PnP pose) |
+                                # all (+ the model's own PnP poses the candidates stage dropped: lab +1 id, demo -1, not adopted)
+      borrow_views: 2           # views of a start from a dropped hypothesis (borrow_starts: all)
     code: [stages/selection.py, stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
 
   refinement:

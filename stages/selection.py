@@ -43,6 +43,32 @@ contests 50 → 58 of 92 (w = 0.5). Re-ranking more than the best trial pose
 (``backward_candidates``) and leaving out template edges inside the saturated
 emitter (``emitter_interior_px``) measured worse and are off by default.
 
+PnP prior (``pnp_prior`` λ > 0): the trial × shift kept per hypothesis minimises
+``cost + λ·d``, d = mean image distance (px) of the emitter corners from where the PnP pose
+puts them (:func:`corner_displacement`) — the hypothesis' pose was fitted to the blob's
+emitter polygon, FDCM's template cost is nearly flat in depth and image shift around it.
+Measured on the cached candidates of the demo (150 frames) and lab seed 303 (120 frames)
+surveys, over sightings ≤ 10 m, ≥ 10° of the true model: FDCM's search (λ = 0) moved the
+start from the PnP pose's median 3.7 / 9.0 cm to 14.2 / 15.2 cm off (better than PnP in
+4 % / 25 % of the blobs; depth scale 1.1, the grid's end, chosen most often on the demo),
+and D²CO's end error follows its start (starts ≤ 2 cm end 1.4 cm off, > 20 cm end 25 cm
+off, lab). ``cost``, ``fdcm_cost`` and the model ranking stay the unpenalised costs.
+At λ = 0.03 (shipped) 99.5 % / 99.8 % of the rows keep the PnP pose exactly, and turning
+the depth and translation search off (``depth_search_steps: 0``, ``search_radius_px: 0``,
+shipped) gave identical detections on both surveys at a fraction of the cost: the FDCM
+cost then scores the PnP pose over the ``view_neighbours`` views and the two rotations
+(model choice, hypothesis choice among corner orderings). λ = 0.003 / 0.01 let FDCM move
+more starts and measured worse (pipeline.yaml).
+
+Starts for models without a kept hypothesis (``borrow_starts``, :func:`borrow_starts`): the
+candidates stage's filters drop a model's PnP poses on their own, and refinement would
+start such a model from the chosen model's pose scaled by the emitter-area ratio (0.4–1.9 m
+off on the lab survey). ``twins``: a model whose emitter polygon equals another's in the
+object frame (model_1 / model_4) is evaluated at that model's hypotheses — the same PnP
+pose; ``all``: also the model's own PnP poses the candidates stage solved but did not keep
+(a cheaper search, and such rows rank after every kept one: they are refinement starts, not
+evidence for the FDCM choice). ``hyp_model_id`` names the model of the ``hyp_id`` row.
+
 The best (lowest-cost) hypothesis per model is kept; the model with the lowest
 cost is the blob's choice (paper: "keep the one with the lowest distance").
 
@@ -67,6 +93,8 @@ rank           int    0 = the blob's chosen model, by increasing cost
 chosen         bool   rank == 0 and finite cost
 reason         str    "" or why the model could not be evaluated (the tensors stage's
                       drop reason, or ``no_roi``) — extra column
+hyp_model_id   str    model of the candidates row ``hyp_id`` (≠ model_id: a twin's
+                      hypothesis, ``borrow_starts``) — extra column
 ============== ====== ===================================================================
 """
 from __future__ import annotations
@@ -89,19 +117,22 @@ from .tensors import kept_hypotheses, project_template, roi_tensors
 
 DEFAULT_PARAMS: dict[str, Any] = {
     "view_neighbours": 4,
-    "search_radius_px": 6,
+    "search_radius_px": 0,
     "search_step_px": 2,
     "depth_search_frac": 0.1,
-    "depth_search_steps": 2,
+    "depth_search_steps": 0,
     "emitter_interior_px": -1.0,
     "backward_weight": 0.5,
     "backward_region_px": 3.0,
     "backward_candidates": 1,
+    "pnp_prior": 0.03,
+    "borrow_starts": "twins",
+    "borrow_views": 2,
 }
 
 COLUMNS = (["blob_id", "model_id", "hyp_id", "view_id", "pose_source", "depth_scale", "cost",
             "fdcm_cost", "backward_cost", "du_px", "dv_px"]
-           + list(POSE_COLUMNS) + ["n_evaluated", "rank", "chosen", "reason"])
+           + list(POSE_COLUMNS) + ["n_evaluated", "rank", "chosen", "reason", "hyp_model_id"])
 
 
 def translation_grid(radius_px: float, step_px: float) -> np.ndarray:
@@ -299,10 +330,31 @@ def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts
         return np.where(lengths > 0, costs / (lengths * tensors.truncate_px), np.nan)
 
 
+def corner_displacement(camera, T_pnp: np.ndarray, poses: list, corners_O: np.ndarray,
+                        shifts: np.ndarray, ref_corners_O=None) -> np.ndarray:
+    """(trials, shifts) mean image distance (px) of the emitter corners under each trial pose
+    shifted by each (du, dv) from their image under the PnP pose ``T_pnp``.
+
+    The PnP pose was fitted to the blob's emitter polygon: this measures how far a trial
+    moved away from that fit (depth scale, view turn, image shift alike). A shift is taken
+    as moving every corner by (du, dv) — exact for the origin, the lateral move of
+    :func:`shifted_pose` keeps depth.
+    """
+    c = np.asarray(corners_O, float).reshape(-1, 3)
+    r = c if ref_corners_O is None else np.asarray(ref_corners_O, float).reshape(-1, 3)
+    c0 = project_camera_points(camera, r @ T_pnp[:3, :3].T + T_pnp[:3, 3])            # (4, 2)
+    R = np.stack([T[:3, :3] for T in poses]); t = np.stack([T[:3, 3] for T in poses])
+    ct = project_camera_points(camera, (c[None] @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3))
+    off = ct.reshape(len(poses), -1, 2) - c0[None]                                     # (P, 4, 2)
+    d = off[:, None, :, :] + shifts[None, :, None, :]                                  # (P, K, 4, 2)
+    return np.sqrt((d * d).sum(axis=3)).mean(axis=2)
+
+
 def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors: chamfer.DistanceTensors,
                         view_neighbours: int, shifts: np.ndarray,
                         depth_scales=(1.0,), emitter_interior_px: float = -1.0,
-                        view_segments: dict | None = None) -> dict[str, Any] | None:
+                        view_segments: dict | None = None, pnp_prior: float = 0.0,
+                        sources=("pnp", "view"), prior_corners_O=None) -> dict[str, Any] | None:
     """Best (cost, view, pose source, depth scale, shift, pose) of one hypothesis.
 
     Searched: ``depth_scales`` (factors on the PnP translation) × the ``view_neighbours``
@@ -313,6 +365,13 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
     the hypotheses of a frame (the template DB is read once per view).
     All trials are projected in one call (:func:`project_templates`) and all trials ×
     shifts are costed in one numba call (:func:`lampflow.chamfer.shift_costs`).
+    ``pnp_prior`` > 0: the trial × shift kept is the one minimising ``cost + pnp_prior·d``,
+    d = mean image distance (px) of the emitter corners from where the PnP pose projects
+    them (:func:`corner_displacement`); ``cost`` stays the unpenalised FDCM cost, the
+    penalised one is returned as ``prior_cost``. ``prior_corners_O``: the emitter corners whose
+    image under ``T_C_O`` is the reference (default: this model's — a hypothesis borrowed
+    from another model passes that model's, whose PnP fitted the blob).
+    ``sources``: which of the two rotations each view is tried with.
     """
     emitter = np.asarray(db_model["emitter_corners"], float) if emitter_interior_px >= 0 else None
     views, _ = nearest_views(db_model, T_C_O, k=max(int(view_neighbours), 1))
@@ -327,8 +386,10 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
         for v in views:
             Tv = Tf.copy()
             Tv[:3, :3] = turned[int(v)]
-            trials.append(("pnp", int(v), float(f), Tf))
-            trials.append(("view", int(v), float(f), Tv))
+            if "pnp" in sources:
+                trials.append(("pnp", int(v), float(f), Tf))
+            if "view" in sources:
+                trials.append(("view", int(v), float(f), Tv))
     segs_O = []
     for _, v, _, _ in trials:
         if v not in view_segs:
@@ -344,18 +405,122 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
     cost = chamfer.shift_costs(tensors, allsegs, starts, shifts)
     found, n_eval = [], len(trials) * len(shifts)
     finite = np.isfinite(cost)
-    best_k = np.argmin(np.where(finite, cost, np.inf), axis=1)  # = nanargmin per trial
-    for (source, v, f, T), c, ok, k in zip(trials, cost, finite.any(axis=1), best_k.tolist()):
+    pen = cost
+    if pnp_prior > 0:
+        pen = cost + pnp_prior * corner_displacement(camera, T_C_O, [T for *_, T in trials],
+                                                     np.asarray(db_model["emitter_corners"], float), shifts,
+                                                     prior_corners_O)
+    best_k = np.argmin(np.where(finite, pen, np.inf), axis=1)  # = nanargmin per trial
+    for (source, v, f, T), c, p, ok, k in zip(trials, cost, pen, finite.any(axis=1), best_k.tolist()):
         if not ok:
             continue
-        found.append({"cost": float(c[k]), "view_id": v, "pose_source": source, "depth_scale": f,
-                      "du_px": float(shifts[k, 0]), "dv_px": float(shifts[k, 1]),
+        found.append({"cost": float(c[k]), "prior_cost": float(p[k]), "view_id": v, "pose_source": source,
+                      "depth_scale": f, "du_px": float(shifts[k, 0]), "dv_px": float(shifts[k, 1]),
                       "T": shifted_pose(T, shifts[k, 0], shifts[k, 1], camera)})
     if not found:
         return None
-    found.sort(key=lambda r: r["cost"])  # stable: ties keep the trial order
+    found.sort(key=lambda r: r["prior_cost"])  # stable: ties keep the trial order
     best = dict(found[0], n_evaluated=n_eval, alternatives=found)
     return best
+
+
+def same_emitter(a_O, b_O, tol_m: float = 1e-3) -> bool:
+    """True when two models' emitter polygons coincide in their object frames (corner by corner)."""
+    a, b = np.asarray(a_O, float).reshape(-1, 3), np.asarray(b_O, float).reshape(-1, 3)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol_m))
+
+
+def dropped_hypotheses(candidates: pd.DataFrame) -> dict[tuple[int, str], list[dict]]:
+    """{(blob, model): [rows]} of the candidates the candidates stage did not keep but solved a finite pose for."""
+    if candidates is None or len(candidates) == 0:
+        return {}
+    m = ~candidates["kept"].to_numpy(bool) & (candidates["model_id"].astype(str).to_numpy() != "")
+    m &= np.isfinite(candidates[list(POSE_COLUMNS)].to_numpy(float)).all(axis=1)
+    sub = candidates[m]
+    out: dict[tuple[int, str], list[dict]] = {}
+    cols = ("blob_id", "model_id", "hyp_id", *POSE_COLUMNS)
+    for vals in zip(*(sub[c].tolist() for c in cols)):
+        r = dict(zip(cols, vals))
+        out.setdefault((int(r["blob_id"]), str(r["model_id"])), []).append(r)
+    return out
+
+
+def borrow_starts(best: dict, p: dict, camera, templates: ArrayTree, subtrees: dict, view_segments: dict,
+                  cache: dict, hyp_roi: dict, hyp_rows: dict, shifts: np.ndarray, depth_scales: np.ndarray,
+                  two_way, dropped_rows: dict) -> None:
+    """In place: an evaluated start for each template-DB model that has no evaluated hypothesis on a
+    blob where another model has one (``borrow_starts``: ``twins`` | ``all`` | ``none``).
+
+    The candidates stage drops a model's PnP hypotheses on its own filters; refinement then
+    starts it from the chosen model's pose scaled by the emitter-area ratio, which measured
+    0.4–1.9 m off (lab seed 303). Here:
+
+    * a **twin** (same emitter polygon in its object frame, e.g. model_1 / model_4): the
+      lender's PnP pose fits the blob's polygon exactly as well for the borrower — it is
+      evaluated like the borrower's own hypothesis (same views, depths, shifts). The
+      lender is the twin with the lowest cost.
+    * otherwise (``all``): the model's own PnP poses on this blob that the candidates stage
+      solved but did not keep (its ``reason``: roll, tilt, world_tilt …) are evaluated in the
+      ROI of the blob's chosen model, with a cheap search (PnP rotation only,
+      ``borrow_views`` views; the usual depths and shifts). Measured: an area-scaled or
+      depth-scanned start from another model's pose (different emitter aspect) went to the
+      far end of any depth range (FDCM's cost is flat there).
+
+    The row keeps the hypothesis' ``hyp_id``; ``hyp_model_id`` names the candidates row's model.
+    """
+    mode = str(p["borrow_starts"])
+    models = [str(m) for m in templates.attrs.get("", {}).get("models", [])]
+    blobs: dict[int, dict[str, dict]] = {}
+    for (blob, model), e in best.items():
+        blobs.setdefault(blob, {})
+        if np.isfinite(e["cost"]):
+            blobs[blob][model] = e
+    for m in models:
+        if m not in subtrees:
+            subtrees[m] = templates.subtree(f"models/{m}")
+    emitters = {m: np.asarray(subtrees[m]["emitter_corners"], float) for m in models}
+    for blob, have in blobs.items():
+        if not have:
+            continue
+        for m in models:
+            if m in have:
+                continue
+            twins = [o for o in have if same_emitter(emitters[m], emitters[o])]
+            if twins:
+                lender = min(twins, key=lambda o: have[o]["cost"])
+                scales, views, sources = depth_scales, int(p["view_neighbours"]), ("pnp", "view")
+                lends = [(hyp_rows.get(int(have[lender]["hyp_id"])), lender)]
+                scales, views, sources = depth_scales, int(p["view_neighbours"]), ("pnp", "view")
+            elif mode == "all":
+                # the model's own PnP poses the candidates stage did not keep, in the ROI of
+                # the blob's chosen model (cheap search: PnP rotation, ``borrow_views`` views)
+                lender = min(have, key=lambda o: have[o]["cost"])
+                rid_ = hyp_roi.get(int(have[lender]["hyp_id"]))
+                lends = [(dict(r, _rid=rid_), m) for r in dropped_rows.get((blob, m), [])]
+                scales, views, sources = depth_scales, int(p["borrow_views"]), ("pnp",)
+            else:
+                continue
+            for row, owner in lends:
+                if row is None:
+                    continue
+                hyp = int(row["hyp_id"])
+                rid = row.get("_rid", hyp_roi.get(hyp))
+                if rid is None:
+                    continue
+                res = evaluate_hypothesis(camera, pose_from_row(row), subtrees[m], cache[rid], views,
+                                          shifts, scales, float(p["emitter_interior_px"]),
+                                          view_segments.setdefault(m, {}), float(p["pnp_prior"]), sources,
+                                          emitters[owner])
+                if res is None:
+                    continue
+                two_way(res, subtrees[m], cache[rid])
+                e = best.get((blob, m), {})
+                prev = e.get("n_evaluated", 0)
+                if np.isfinite(e.get("cost", np.nan)) and e["prior_cost"] <= res["prior_cost"]:
+                    e["n_evaluated"] = prev + res["n_evaluated"]
+                    continue
+                best[(blob, m)] = dict(res, hyp_id=hyp, reason="", hyp_model_id=owner,
+                                       n_evaluated=prev + res["n_evaluated"], fallback=not twins)
 
 
 class _Row(dict):
@@ -380,7 +545,10 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         ``depth_search_frac`` (fraction of the PnP distance), ``depth_search_steps``,
         ``backward_weight`` (w ∈ [0, 1], 0 = FDCM only), ``backward_region_px`` (px around the
         template's hull whose image segments count), ``backward_candidates`` (best trial
-        poses re-ranked by the two-way cost), ``emitter_interior_px`` (px; < 0 = off).
+        poses re-ranked by the two-way cost), ``emitter_interior_px`` (px; < 0 = off),
+        ``pnp_prior`` (cost per px of emitter-corner displacement from the PnP pose; 0 = off),
+        ``borrow_starts`` (none | twins | all), ``borrow_views`` (views of a start from a
+        dropped hypothesis).
 
     Returns
     -------
@@ -395,6 +563,27 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         for h in json.loads(hyps_):
             hyp_roi[int(h)] = int(rid_)
     w_back, emitter_px = float(p["backward_weight"]), float(p["emitter_interior_px"])
+    dt_mask = tensors.attrs.get("", {}).get("dt_mask", "precise")
+
+    def two_way(res: dict, db_model: ArrayTree, roi: chamfer.DistanceTensors) -> None:
+        """In place: re-rank the best poses of the best trials of ``res`` by the two-way cost."""
+        alternatives = res.pop("alternatives")
+        res["fdcm_cost"] = res["cost"]
+        res["backward_cost"] = np.nan
+        if w_back <= 0:
+            return
+        scored = []
+        for alt in alternatives[:max(int(p["backward_candidates"]), 1)]:
+            segs = project_template(camera, alt["T"], view_slice(db_model, alt["view_id"], "segments"))
+            segs = segs[np.isfinite(segs).all(axis=1)]
+            if emitter_px >= 0:
+                segs = segs[~emitter_interior(camera, alt["T"], db_model["emitter_corners"], segs, emitter_px)]
+            back = backward_cost(roi, segs, float(p["backward_region_px"]), dt_mask)
+            cost2 = (1.0 - w_back) * alt["cost"] + w_back * back
+            scored.append(dict(alt, fdcm_cost=alt["cost"], backward_cost=back, cost=cost2,
+                               prior_cost=cost2 + alt["prior_cost"] - alt["cost"]))
+        res.update(min(scored, key=lambda r: r["prior_cost"]))
+
     cache: dict[int, chamfer.DistanceTensors] = {}
     view_segments: dict[str, dict] = {}  # model → {view: segments}, read once per frame
     best: dict[tuple[int, str], dict] = {}
@@ -419,32 +608,22 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
         res = evaluate_hypothesis(camera, pose_from_row(row._asdict()), subtrees[row.model_id],
                                   cache[rid], int(p["view_neighbours"]), shifts, depth_scales,
                                   float(p["emitter_interior_px"]),
-                                  view_segments.setdefault(str(row.model_id), {}))
+                                  view_segments.setdefault(str(row.model_id), {}),
+                                  float(p["pnp_prior"]))
         if res is None:
             if not np.isfinite(entry["cost"]):
                 entry["reason"] = "empty_template"
             continue
-        alternatives = res.pop("alternatives")
-        res["fdcm_cost"] = res["cost"]
-        res["backward_cost"] = np.nan
-        if w_back > 0:  # re-rank the best poses of the best trials by the two-way cost
-            db_model = subtrees[row.model_id]
-            scored = []
-            for alt in alternatives[:max(int(p["backward_candidates"]), 1)]:
-                segs = project_template(camera, alt["T"], view_slice(db_model, alt["view_id"], "segments"))
-                segs = segs[np.isfinite(segs).all(axis=1)]
-                if emitter_px >= 0:
-                    segs = segs[~emitter_interior(camera, alt["T"], db_model["emitter_corners"], segs, emitter_px)]
-                back = backward_cost(cache[rid], segs, float(p["backward_region_px"]),
-                                     tensors.attrs.get("", {}).get("dt_mask", "precise"))
-                scored.append(dict(alt, fdcm_cost=alt["cost"], backward_cost=back,
-                                   cost=(1.0 - w_back) * alt["cost"] + w_back * back))
-            res.update(min(scored, key=lambda r: r["cost"]))
+        two_way(res, subtrees[row.model_id], cache[rid])
         n_prev = entry["n_evaluated"]
-        if not np.isfinite(entry["cost"]) or res["cost"] < entry["cost"]:
+        if not np.isfinite(entry["cost"]) or res["prior_cost"] < entry.get("prior_cost", entry["cost"]):
             entry.clear()
-            entry.update(res, hyp_id=hyp, reason="")
+            entry.update(res, hyp_id=hyp, reason="", hyp_model_id=str(row.model_id))
         entry["n_evaluated"] = n_prev + res["n_evaluated"]
+    if p["borrow_starts"] != "none":
+        borrow_starts(best, p, camera, templates, subtrees, view_segments, cache, hyp_roi,
+                      {int(r["hyp_id"]): r for r in kept_rows}, shifts, depth_scales, two_way,
+                      dropped_hypotheses(candidates))
     rows = []
     nan_pose = {c: float("nan") for c in POSE_COLUMNS}
     for (blob, model), e in best.items():
@@ -455,10 +634,14 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
                      "backward_cost": e.get("backward_cost", np.nan),
                      "du_px": e.get("du_px", np.nan), "dv_px": e.get("dv_px", np.nan),
                      **(pose_to_row(e["T"]) if "T" in e else nan_pose),
-                     "n_evaluated": e["n_evaluated"], "reason": e["reason"]})
+                     "n_evaluated": e["n_evaluated"], "reason": e["reason"],
+                     "hyp_model_id": e.get("hyp_model_id", model), "_fallback": bool(e.get("fallback", False))})
     # sort (blob, cost with NaN last, model), stable, then rank within the blob — in
     # Python: the pandas sort/groupby/astype chain cost ~10 ms per frame for a few rows
-    rows.sort(key=lambda r: (r["blob_id"], r["cost"] if np.isfinite(r["cost"]) else np.inf, r["model_id"]))
+    # rows from hypotheses the candidates stage dropped (borrow_starts "all") rank after the
+    # others: they are starts for refinement, not evidence for the FDCM choice
+    rows.sort(key=lambda r: (r["blob_id"], r["_fallback"], r["cost"] if np.isfinite(r["cost"]) else np.inf,
+                             r["model_id"]))
     prev = None
     for r in rows:
         r["rank"] = r_ = 0 if r["blob_id"] != prev else r_ + 1

@@ -42,7 +42,9 @@ def test_rendered_lamp_selects_its_model(catalogue, templates, model_id, view):
     blob = int(own.blob_id.iloc[int(np.argmin(err))])
     mine = sel[sel.blob_id == blob]
     kept_models = set(cand.loc[cand.kept & (cand.blob_id == blob), "model_id"])
-    assert set(mine.model_id) == kept_models            # every model's cost is kept
+    own_rows = mine[mine.hyp_model_id == mine.model_id]
+    own_rows = own_rows[own_rows.hyp_id.isin(cand.loc[cand.kept, "hyp_id"])]
+    assert set(own_rows.model_id) == kept_models        # every model's cost is kept (others: borrow_starts)
     assert mine.loc[mine.chosen, "model_id"].item() == model_id
     assert (mine.cost.between(0, 1)).all() and mine["rank"].tolist() == list(range(len(mine)))
     if model_id in ("model_1", "model_4"):  # the twins share the emitter: only the frame differs
@@ -64,7 +66,8 @@ def test_translation_search_recovers_an_image_shift(catalogue, templates):
     hyp = pd.DataFrame([{**row, **pose_to_row(T_off)}])
     tens = compute_tensors(img, CAMERA, hyp, templates, {})
     sel = sstage.select_models(CAMERA, hyp, templates, tens["rois"], tens["tensors"],
-                               {"depth_search_steps": 0, "view_neighbours": 1})["selection"]
+                               {"depth_search_steps": 0, "view_neighbours": 1, "pnp_prior": 0.0,
+                                "search_radius_px": 6, "search_step_px": 2})["selection"]
     best = sel.iloc[0]
     # within one grid step of the shift that undoes the offset (perspective and the
     # coarse view grid of the test DB move the optimum by ≤ 1 step)
@@ -179,3 +182,76 @@ def test_projection_without_jacobian_equals_opencv():
         cam = type(CAMERA)(K=CAMERA.K, width=CAMERA.width, height=CAMERA.height, dist=dist)
         ref = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)[0].reshape(-1, 2)
         np.testing.assert_allclose(sstage.project_camera_points(cam, pts), ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["twins", "all"])
+def test_model_without_a_kept_hypothesis_gets_a_start(catalogue, templates, mode):
+    # rendered model_1; the candidates stage is made to keep no model_1 hypothesis (as its
+    # filters do on the lab survey): "twins" — model_4, the same emitter, keeps its own;
+    # "all" — model_4 dropped too, model_1's own PnP rows only marked not kept, a model_2 row kept
+    T_true = lamp_pose(VIEWS[2])
+    img = render_lamps([(catalogue.models["model_1"], T_true)])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    own = cand[cand.kept & (cand.model_id == "model_1")]
+    err = [np.linalg.norm(T[:3, 3] - T_true[:3, 3]) for T in poses_from_table(own)]
+    assert err and min(err) < 0.05 * np.linalg.norm(T_true[:3, 3])   # precondition: a PnP pose to use
+    cand = cand[cand.blob_id == int(own.blob_id.iloc[int(np.argmin(err))])].copy()
+    drop = cand.model_id.isin(["model_1"] if mode == "twins" else ["model_1", "model_4"])
+    cut = cand.copy()
+    cut.loc[drop, "kept"] = False
+    cut.loc[drop, "reason"] = "world_tilt"
+    if mode == "all":   # as on the lab survey: model_2's PnP on model_1's polygon kept, model_1's not
+        lender = cut.index[cut.model_id == "model_2"][:1]
+        cut.loc[lender, "kept"], cut.loc[lender, "reason"] = True, ""
+    assert cut.kept.any()
+    tens = compute_tensors(img, CAMERA, cut, templates, {})
+    params = {}   # shipped defaults
+    sel = {m: sstage.select_models(CAMERA, cut, templates, tens["rois"], tens["tensors"],
+                                   dict(params, borrow_starts=m))["selection"] for m in ("none", mode)}
+    assert "model_1" not in set(sel["none"].model_id)      # before: refinement's area-scaled guess only
+    got = sel[mode][sel[mode].model_id == "model_1"]
+    assert len(got) == 1 and np.isfinite(got.cost.item()) and got.reason.item() == ""
+    T_got = pose_from_row(got.iloc[0])
+    assert np.linalg.norm(T_got[:3, 3] - T_true[:3, 3]) < 0.03 * np.linalg.norm(T_true[:3, 3])
+    assert got.hyp_model_id.item() == ("model_4" if mode == "twins" else "model_1")
+    rest = sel[mode][sel[mode].model_id != "model_1"].reset_index(drop=True)
+    if mode == "twins":
+        # the twin's PnP pose is model_1's own: the same row as if model_1's had been kept
+        full = compute_tensors(img, CAMERA, cand, templates, {})
+        ref = sstage.select_models(CAMERA, cand, templates, full["rois"], full["tensors"], params)["selection"]
+        ref = ref[ref.model_id == "model_1"].iloc[0]
+        np.testing.assert_allclose(T_got, pose_from_row(ref), atol=1e-6)
+        assert (got.view_id.item(), got.depth_scale.item()) == (ref.view_id, ref.depth_scale)
+        assert got.cost.item() == pytest.approx(ref.cost, abs=1e-6)
+        pd.testing.assert_frame_equal(rest.drop(columns=["rank", "chosen"]),   # other rows untouched
+                                      sel["none"].drop(columns=["rank", "chosen"]).reset_index(drop=True))
+    else:
+        # a start from a dropped hypothesis is never the blob's FDCM choice
+        assert not got.chosen.item() and got["rank"].item() > 0
+        assert sel[mode].loc[sel[mode].chosen, "model_id"].tolist() == ["model_2"]
+        assert set(sel[mode].model_id) == {"model_1", "model_2", "model_3", "model_4"}
+
+def test_corner_displacement_and_the_pnp_prior(catalogue, templates):
+    T = lamp_pose(VIEWS[1])
+    em = np.asarray(catalogue.models["model_1"].emitter_corners, float)
+    shifts = np.array([[0.0, 0.0], [3.0, 4.0]])
+    far = T.copy()
+    far[:3, 3] *= 1.1
+    d = sstage.corner_displacement(CAMERA, T, [T, far], em, shifts)
+    assert d[0].tolist() == pytest.approx([0.0, 5.0], abs=1e-9)
+    uv0, uv1 = CAMERA.project(T, em), CAMERA.project(far, em)
+    assert d[1, 0] == pytest.approx(np.linalg.norm(uv1 - uv0, axis=1).mean(), rel=1e-9)
+    # the prior keeps an exact PnP pose where FDCM's grid would move it (rendered model_1)
+    img = render_lamps([(catalogue.models["model_1"], T)])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    row = cand[cand.kept & (cand.model_id == "model_1")].iloc[0].to_dict()
+    hyp = pd.DataFrame([{**row, **pose_to_row(T)}])
+    tens = compute_tensors(img, CAMERA, hyp, templates, {})
+    out = {}
+    for lam in (0.0, 1.0):
+        out[lam] = sstage.select_models(CAMERA, hyp, templates, tens["rois"], tens["tensors"],
+                                        {"pnp_prior": lam})["selection"].iloc[0]
+    strong = out[1.0]
+    assert (strong.depth_scale, strong.du_px, strong.dv_px, strong.pose_source) == (1.0, 0.0, 0.0, "pnp")
+    np.testing.assert_allclose(pose_from_row(strong)[:3, 3], T[:3, 3], atol=1e-9)
+    assert out[0.0].cost <= strong.cost + 1e-12       # the prior trades cost for staying on the fit
