@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import io
 import json
@@ -273,6 +274,9 @@ def output_path(d: Path, name: str, fmt: str) -> Path:
 #: 88 / 4.00, zstd-2 105 / 3.07, zstd-3 115 / 2.84, blosc-lz4-5-shuffle 103 / 6.94. zstd-1:
 #: 19 % less CPU than zstd-3 (wall 132 vs 172 ms) for 19 % more bytes; "none" saves 27 ms
 #: more but writes 6.4x the bytes (13 GB for 600 frames without drop_after_use).
+#: Since the synchronous write/read path (same command plus --codecs none,zstd-1
+#: --baseline <old cache.py>, one run, load 4.7-5.0): zstd-1 64 (was 96 in that run), none
+#: 17 (was 61); zstd-1's compression is now most of its write.
 ZARR_CODEC = "zstd-1"
 _IO_THREADS = [0]          # 0: asyncio's default pool size
 _LOOPS = threading.local()
@@ -298,8 +302,9 @@ def zarr_codec(spec: str = ""):
 
 
 def set_io_threads(n: int) -> None:
-    """Threads of the pool that compresses and writes zarr chunks in :func:`write_zarr`
-    (a pool per calling thread; 0: asyncio's default size)."""
+    """Threads that compress and write the arrays of one :func:`write_zarr` call (one pool
+    per process; 0: min(4, cores)); the generic async path uses a pool of this size per
+    calling thread (0: asyncio's default size)."""
     _IO_THREADS[0] = max(0, int(n))
 
 
@@ -327,14 +332,28 @@ def write_zarr(path: Path, tree: ArrayTree, group: str = "", codec: str = "") ->
     ``path`` (created by an earlier call) — per-frame stages append one frame's group at a
     time, so a batch's arrays never need to be in memory together.
 
-    Arrays are created concurrently through zarr's async API: per-array metadata
-    I/O dominates for the many small arrays of per-frame batches (measured 2×
-    faster than sequential creation for 32 small arrays). ``codec``: see :func:`zarr_codec`.
+    The store is written through zarr's synchronous store and codec calls
+    (:func:`_write_zarr_sync`): one ``zarr.json`` per group and array and one file per
+    chunk, exactly the files zarr's own async API writes, without its existence checks,
+    implicit-parent writes and event-loop round trips (16 demo tensors frames, about 7 arrays
+    in 3-4 groups each: 89 → 18 store calls per frame; benchmarks/tensor_codecs.py). A tree
+    that path does not cover (a codec without a synchronous implementation, an attrs key
+    that is also an array) goes through zarr's async API as before. ``codec``: see
+    :func:`zarr_codec`.
     """
-    _run_async(_write_zarr_async(path, tree, group.strip("/"), zarr_codec(codec)))
+    spec = codec or os.environ.get("LAMPFLOW_ZARR_CODEC") or ZARR_CODEC
+    compressor = zarr_codec(spec)                     # validates the spec either way
+    prefix = group.strip("/")
+    try:
+        plan = _plan_write(tree, spec)
+    except _Generic:
+        _run_async(_write_zarr_async(path, tree, prefix, compressor))
+        return
+    _write_zarr_sync(Path(path), prefix, plan)
 
 
 async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "", compressor=None) -> None:
+    """The generic writer: zarr's async API, arrays created concurrently."""
     import asyncio
 
     import zarr.api.asynchronous as za
@@ -355,14 +374,9 @@ async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "", compr
             await g.update_attributes(to_jsonable(tree.attrs[gpath]))
 
     async def array(k):
-        arr = np.asarray(tree[k])   # not ascontiguousarray: it turns 0-d arrays into 1-d
-        arr = arr if arr.flags.c_contiguous else arr.copy()
-        if arr.dtype == object:
-            raise TypeError(f"array {k!r} has dtype object; store strings in attrs or as fixed-width bytes")
-        row_bytes = max(1, arr.nbytes // max(1, arr.shape[0] if arr.ndim else 1))
-        chunk0 = max(1, min(arr.shape[0] if arr.ndim else 1, (64 << 20) // row_bytes))
-        chunks = ((max(1, chunk0),) + tuple(max(1, d) for d in arr.shape[1:])) if arr.ndim else ()
-        a = await za.create_array(store=store, name=at(k), shape=arr.shape, dtype=arr.dtype, chunks=chunks if arr.ndim else "auto",
+        arr = _array_value(tree, k)
+        a = await za.create_array(store=store, name=at(k), shape=arr.shape, dtype=arr.dtype,
+                                  chunks=_chunk_shape(arr) if arr.ndim else "auto",
                                   compressors=compressor, fill_value=0,
                                   # no all-equal-to-fill test of every chunk before writing it
                                   # (measured: a quarter of the write time of a tensors frame)
@@ -372,6 +386,289 @@ async def _write_zarr_async(path: Path, tree: ArrayTree, prefix: str = "", compr
 
     await asyncio.gather(*(group(g) for g in sorted(k for k in tree.attrs if k)))
     await asyncio.gather(*(array(k) for k in sorted(tree)))
+
+
+#: the largest chunk of a cache array: arrays are chunked along axis 0 only above this
+CHUNK_BYTES = 64 << 20
+
+
+class _Generic(Exception):
+    """The synchronous zarr path does not cover this tree or store: use zarr's own API."""
+
+
+def _array_value(tree: ArrayTree, k: str) -> np.ndarray:
+    arr = np.asarray(tree[k])
+    arr = arr if arr.flags.c_contiguous else arr.copy()   # not ascontiguousarray: it turns 0-d arrays into 1-d
+    if arr.dtype == object:
+        raise TypeError(f"array {k!r} has dtype object; store strings in attrs or as fixed-width bytes")
+    return arr
+
+
+def _chunk_shape(arr: np.ndarray) -> tuple[int, ...]:
+    """One chunk per array, split along axis 0 only past :data:`CHUNK_BYTES`."""
+    if not arr.ndim:
+        return ()
+    row_bytes = max(1, arr.nbytes // max(1, arr.shape[0]))
+    chunk0 = max(1, min(arr.shape[0], CHUNK_BYTES // row_bytes))
+    return (chunk0,) + tuple(max(1, d) for d in arr.shape[1:])
+
+
+@functools.lru_cache(maxsize=128)
+def _array_template(dtype: np.dtype, ndim: int, spec: str):
+    """zarr's own array metadata for this dtype, rank and codec, built once by zarr's public
+    ``create_array`` (on a memory store, so with every default it applies); the writes then
+    only put in each array's shape and chunk shape. The metadata and its encoding stay
+    zarr's; tests/test_engine.py checks the files are byte-identical to zarr's own writes."""
+    import zarr
+    from zarr.abc.codec import SupportsSyncCodec
+    from zarr.storage import MemoryStore
+
+    a = zarr.create_array(store=MemoryStore(), shape=(1,) * ndim, dtype=dtype,
+                          chunks=(1,) * ndim if ndim else "auto", compressors=zarr_codec(spec),
+                          fill_value=0, config={"write_empty_chunks": True})
+    meta = a.metadata
+    if not all(isinstance(c, SupportsSyncCodec) for c in meta.codecs):
+        raise _Generic(spec)
+    return meta
+
+
+def _array_meta(arr: np.ndarray, spec: str):
+    import dataclasses
+
+    from zarr.core.chunk_grids import RegularChunkGrid
+
+    try:
+        t = _array_template(arr.dtype, arr.ndim, spec)
+    except _Generic:
+        raise
+    except (TypeError, ValueError) as exc:   # a dtype zarr's create_array rejects: let it say so
+        raise _Generic(str(exc)) from exc
+    return dataclasses.replace(t, shape=arr.shape, chunk_grid=RegularChunkGrid(chunk_shape=_chunk_shape(arr)))
+
+
+def _chunk_spec(meta):
+    from zarr.core.array_spec import ArrayConfig
+    from zarr.core.buffer import default_buffer_prototype
+
+    return meta.get_chunk_spec((0,) * len(meta.shape), ArrayConfig.from_dict({"write_empty_chunks": True}),
+                               default_buffer_prototype())
+
+
+def _chunk_grid(meta) -> Iterator[tuple[tuple[int, ...], tuple[slice, ...]]]:
+    """Every chunk of a regular grid: its coordinates and the region of the array it holds."""
+    shape, chunk = meta.shape, meta.chunk_grid.chunk_shape
+    for coords in np.ndindex(*(-(-s // c) for s, c in zip(shape, chunk))):
+        yield coords, tuple(slice(i * c, min((i + 1) * c, s)) for i, c, s in zip(coords, chunk, shape))
+
+
+def _encode_chunks(meta, arr: np.ndarray) -> list[tuple[str, Any]]:
+    """The chunk files of ``arr``: zarr's codecs applied in order through their synchronous
+    ``_encode_sync`` (the ``SupportsSyncCodec`` protocol), as zarr's codec pipeline does
+    (an edge chunk is padded to the chunk shape with the fill value)."""
+    from zarr.core.buffer import default_buffer_prototype
+
+    proto = default_buffer_prototype()
+    spec0 = _chunk_spec(meta)
+    chunk = meta.chunk_grid.chunk_shape
+    out = []
+    for coords, region in _chunk_grid(meta):
+        block = arr[region] if arr.ndim else arr
+        if block.shape != chunk:
+            full = np.full(chunk, meta.fill_value, dtype=arr.dtype)
+            full[tuple(slice(0, n) for n in block.shape)] = block
+            block = full
+        x, spec = proto.nd_buffer.from_ndarray_like(block), spec0
+        for c in meta.codecs:
+            x = c._encode_sync(x, spec)
+            spec = c.resolve_metadata(spec)
+        if x is None:       # a codec that drops the chunk: only zarr's pipeline knows what to store
+            raise _Generic("codec returned no chunk")
+        out.append((meta.encode_chunk_key(coords), x))
+    return out
+
+
+def _plan_write(tree: ArrayTree, spec: str) -> tuple[dict, list]:
+    """What :func:`_write_zarr_sync` writes: ``{group path: attrs}`` (every group of the tree
+    and every parent of an array, as zarr creates implicit parents) and ``[(array path,
+    array, metadata)]``. Raises :class:`_Generic` before anything is written."""
+    arrays = [(k, _array_value(tree, k)) for k in sorted(tree)]
+    groups = {"": tree.attrs.get("") or {}}
+    for g in tree.attrs:
+        if g:
+            groups[g] = tree.attrs[g] or {}
+    for k in [k for k, _ in arrays] + [g for g in tree.attrs if g]:
+        parts = k.split("/")
+        for i in range(1, len(parts)):
+            groups.setdefault("/".join(parts[:i]), {})
+    if any(k in groups for k, _ in arrays):
+        raise _Generic("a path is both a group and an array")
+    return groups, [(k, arr, _array_meta(arr, spec)) for k, arr in arrays]
+
+
+_ENCODE_POOL: dict[str, Any] = {}
+_ENCODE_POOL_LOCK = threading.Lock()
+
+
+def _encode_pool():
+    """The process's pool for encoding the arrays of one write concurrently (zstd and blosc
+    release the GIL): :func:`set_io_threads` threads, None for one."""
+    n = _IO_THREADS[0] or min(4, os.cpu_count() or 1)
+    if n <= 1:
+        return None
+    with _ENCODE_POOL_LOCK:
+        # (a pool inherited through fork has no threads: a forked child makes its own)
+        if _ENCODE_POOL.get("n") != n or _ENCODE_POOL.get("pid") != os.getpid():
+            from concurrent.futures import ThreadPoolExecutor
+
+            old = _ENCODE_POOL.get("pool")
+            if old is not None and _ENCODE_POOL.get("pid") == os.getpid():
+                old.shutdown(wait=False)
+            _ENCODE_POOL.update(n=n, pid=os.getpid(),
+                                pool=ThreadPoolExecutor(max_workers=n, thread_name_prefix="lampflow-zarr"))
+        return _ENCODE_POOL["pool"]
+
+
+def _write_zarr_sync(path: Path, prefix: str, plan: tuple[dict, list]) -> None:
+    """Write a planned tree with zarr's synchronous store calls (``LocalStore.set_sync``: an
+    atomic write per file), replacing what was at ``prefix`` (zarr's ``mode="w"``)."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.group import GroupMetadata
+    from zarr.storage import LocalStore
+
+    groups, arrays = plan
+    proto = default_buffer_prototype()
+    node = path / prefix if prefix else path
+    if node.is_dir():
+        shutil.rmtree(node)
+    store = LocalStore(str(path))
+    at = (lambda k: f"{prefix}/{k}" if k else prefix) if prefix else (lambda k: k)
+    key = lambda k, name: f"{at(k)}/{name}" if at(k) else name   # noqa: E731
+    if prefix:          # the parents of the prefix, as zarr's open_group(mode="w") makes them
+        parts = prefix.split("/")
+        for i in range(len(parts)):
+            p = "/".join(parts[:i])
+            if not (path / p / "zarr.json").is_file():
+                store.set_sync(f"{p}/zarr.json" if p else "zarr.json",
+                               GroupMetadata(zarr_format=3).to_buffer_dict(proto)["zarr.json"])
+    for g in sorted(groups):
+        doc = GroupMetadata(attributes=to_jsonable(groups[g]), zarr_format=3).to_buffer_dict(proto)
+        store.set_sync(key(g, "zarr.json"), doc["zarr.json"])
+
+    def one(item):
+        k, arr, meta = item
+        store.set_sync(key(k, "zarr.json"), meta.to_buffer_dict(proto)["zarr.json"])
+        if arr.size:
+            for ck, buf in _encode_chunks(meta, arr):
+                store.set_sync(key(k, ck), buf)
+
+    pool = _encode_pool() if sum(a.nbytes > (1 << 20) for _, a, _ in arrays) > 1 else None
+    if pool is None:
+        for item in arrays:
+            one(item)
+    else:
+        list(pool.map(one, arrays))
+
+
+class _StoredArray:
+    """One array of a zarr v3 store, read through zarr's metadata class, its synchronous
+    store read and its codecs' ``_decode_sync``; ``a[...]`` decodes it."""
+
+    __slots__ = ("store", "key", "meta")
+
+    def __init__(self, store, key: str, doc: dict):
+        from zarr.abc.codec import SupportsSyncCodec
+        from zarr.core.chunk_grids import RegularChunkGrid
+        from zarr.core.metadata.v3 import ArrayV3Metadata
+
+        try:
+            meta = ArrayV3Metadata.from_dict(doc)
+        except (TypeError, ValueError, KeyError) as exc:   # zarr's own reader reports it
+            raise _Generic(key) from exc
+        if (not isinstance(meta.chunk_grid, RegularChunkGrid) or meta.storage_transformers
+                or not all(isinstance(c, SupportsSyncCodec) for c in meta.codecs)):
+            raise _Generic(key)
+        self.store, self.key, self.meta = store, key, meta
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.meta.shape)
+
+    def __getitem__(self, sel) -> np.ndarray:
+        if sel is not Ellipsis:
+            raise IndexError("a stored array is read whole: a[...]")
+        meta = self.meta
+        dtype = meta.dtype.to_native_dtype()
+        out = self._decode_into_fresh(dtype)
+        if out is not None:
+            return out
+        spec0 = _chunk_spec(meta)
+        specs = []
+        for c in meta.codecs:
+            specs.append(spec0)
+            spec0 = c.resolve_metadata(spec0)
+        out = None
+        for coords, region in _chunk_grid(meta):
+            buf = self.store.get_sync(f"{self.key}/{meta.encode_chunk_key(coords)}" if self.key
+                                      else meta.encode_chunk_key(coords))
+            if buf is None:
+                continue                             # a chunk never written: fill value
+            for c, spec in zip(reversed(meta.codecs), reversed(specs)):
+                buf = c._decode_sync(buf, spec)
+            block = buf.as_numpy_array()
+            if out is None and block.shape == meta.shape:   # the one chunk is the array
+                # a fresh writable array, as zarr gives (a decoded chunk can be a read-only
+                # view of the bytes read)
+                out = block if block.dtype == dtype and block.flags.writeable else np.array(block, dtype=dtype)
+                continue
+            if out is None:
+                out = np.full(meta.shape, meta.fill_value, dtype=dtype)
+            out[region] = block[tuple(slice(0, r.stop - r.start) for r in region)] if region else block
+        if out is None:
+            out = np.full(meta.shape, meta.fill_value, dtype=dtype)
+        return out
+
+
+    def _decode_into_fresh(self, dtype: np.dtype) -> np.ndarray | None:
+        """The cache's own layout (one chunk; bytes codec in native order, then zstd, blosc or
+        nothing) decoded straight into the array returned, or None for any other layout.
+        Hand-written around zarr's codecs for one reason: their ``_decode_sync`` returns a
+        read-only view of new bytes, which must then be copied into a writable array as
+        zarr's pipeline does — measured, that copy doubled the decode time (13 → 26 ms per
+        demo frame, zstd-1). The decoders are numcodecs', as zarr's codecs use."""
+        import sys
+
+        from zarr.codecs import BloscCodec, BytesCodec, ZstdCodec
+
+        meta = self.meta
+        codecs = meta.codecs
+        if (tuple(meta.chunk_grid.chunk_shape) != tuple(meta.shape) or not codecs
+                or not isinstance(codecs[0], BytesCodec) or len(codecs) > 2
+                or (codecs[0].endian is not None and codecs[0].endian.value != sys.byteorder)
+                or (len(codecs) == 2 and not isinstance(codecs[1], (ZstdCodec, BloscCodec)))
+                or not dtype.isnative):
+            return None
+        ckey = meta.encode_chunk_key((0,) * len(meta.shape))
+        ckey = f"{self.key}/{ckey}" if self.key else ckey
+        out = np.empty(meta.shape, dtype=dtype)
+        dest = out.reshape(-1).view(np.uint8)
+        if len(codecs) == 1:        # uncompressed: the file read straight into the array
+            try:
+                with open(Path(self.store.root) / ckey, "rb") as fh:
+                    n = fh.readinto(dest)
+                    if n != dest.nbytes or fh.read(1):
+                        raise ValueError(f"{ckey}: {os.fstat(fh.fileno()).st_size} bytes, expected {dest.nbytes}")
+            except FileNotFoundError:
+                return np.full(meta.shape, meta.fill_value, dtype=dtype)   # never written: the fill value
+            return out
+        raw = self.store.get_sync(ckey)
+        if raw is None:
+            return np.full(meta.shape, meta.fill_value, dtype=dtype)
+        if isinstance(codecs[1], ZstdCodec):
+            from numcodecs.zstd import decompress
+        else:
+            from numcodecs.blosc import decompress
+        decompress(raw.as_numpy_array(), dest)
+        return out
 
 
 class LazyArrayTree(ArrayTree):
@@ -408,22 +705,93 @@ class LazyArrayTree(ArrayTree):
 def read_zarr(path: Path, group: str = "", lazy: bool = False) -> ArrayTree:
     """zarr v3 group → ArrayTree; with ``group`` only that sub-group, its paths made relative
     (an absent sub-group reads as an empty tree, as :meth:`ArrayTree.subtree` gives);
-    ``lazy``: a :class:`LazyArrayTree` (arrays decoded when first read)."""
-    import zarr
+    ``lazy``: a :class:`LazyArrayTree` (arrays decoded when first read).
+
+    Read through zarr's synchronous store and codec calls (:func:`_read_zarr_sync`); a
+    store that path does not cover (no root document, consolidated metadata, sharding, a
+    codec without a synchronous implementation) is read by zarr's own API."""
+    group = group.strip("/")
+    try:
+        found = _read_zarr_sync(Path(path), group)
+    except _Generic:
+        found = _read_zarr_generic(Path(path), group)
+    if found is None:
+        return ArrayTree()
+    arrays, attrs = found
+    if lazy:
+        return LazyArrayTree(arrays, attrs)
+    tree = ArrayTree(attrs=attrs)
+    for p, member in arrays.items():
+        tree[p] = np.asarray(member[...]).reshape(member.shape)
+    return tree
+
+
+def _node_doc(store, key: str) -> dict | None:
+    buf = store.get_sync(f"{key}/zarr.json" if key else "zarr.json")
+    if buf is None:
+        return None
+    doc = json.loads(buf.to_bytes())
+    if not isinstance(doc, dict) or doc.get("zarr_format") != 3 or doc.get("node_type") not in ("group", "array"):
+        raise _Generic(key)
+    if doc["node_type"] == "group" and doc.get("consolidated_metadata"):
+        raise _Generic(key)     # zarr lists such a group's members from that document
+    return doc
+
+
+def _read_zarr_sync(path: Path, group: str) -> tuple[dict, dict] | None:
+    """``(arrays, attrs)`` of the group at ``group`` (None: absent), walked depth first by
+    name as zarr's ``members()`` lists a group's children (those with a ``zarr.json``)."""
     from zarr.storage import LocalStore
 
-    root = zarr.open_group(store=LocalStore(str(path), read_only=True), mode="r")
-    group = group.strip("/")
-    if group:
-        try:
-            root = root[group]
-        except KeyError:
-            return ArrayTree()
-    attrs = {"": dict(root.attrs)}
+    store = LocalStore(str(path), read_only=True)
+    if not (path / "zarr.json").is_file():
+        raise _Generic("no root group")       # zarr raises its own error for that
+    doc = _node_doc(store, group)
+    if doc is None:
+        return None
+    if doc["node_type"] != "group":
+        raise _Generic(group)
+    attrs = {"": dict(doc.get("attributes") or {})}
     arrays = {}
     # an explicit stack, not a recursive closure: that closure would hold the arrays in a
     # reference cycle, freed only by the cyclic GC — measured: a per-frame reader kept
     # every frame's arrays of a batch alive (tests/test_engine.py, streamed zarr)
+    stack = [("", iter(sorted(os.listdir(path / group if group else path))))]
+    while stack:
+        prefix, names = stack[-1]
+        name = next(names, None)
+        if name is None:
+            stack.pop()
+            continue
+        p = f"{prefix}{name}"
+        key = f"{group}/{p}" if group else p
+        if name == "zarr.json" or not (path / key).is_dir():
+            continue
+        child = _node_doc(store, key)
+        if child is None:
+            continue        # not a node (zarr skips it with a warning)
+        if child["node_type"] == "group":
+            if child.get("attributes"):
+                attrs[p] = dict(child["attributes"])
+            stack.append((p + "/", iter(sorted(os.listdir(path / key)))))
+        else:
+            arrays[p] = _StoredArray(store, key, child)
+    return arrays, attrs
+
+
+def _read_zarr_generic(path: Path, group: str) -> tuple[dict, dict] | None:
+    """The same walk through zarr's own synchronous API."""
+    import zarr
+    from zarr.storage import LocalStore
+
+    root = zarr.open_group(store=LocalStore(str(path), read_only=True), mode="r")
+    if group:
+        try:
+            root = root[group]
+        except KeyError:
+            return None
+    attrs = {"": dict(root.attrs)}
+    arrays = {}
     stack = [("", iter(sorted(root.members(), key=lambda kv: kv[0])))]   # depth first, by name
     while stack:
         prefix, members = stack[-1]
@@ -439,12 +807,7 @@ def read_zarr(path: Path, group: str = "", lazy: bool = False) -> ArrayTree:
             stack.append((p + "/", iter(sorted(member.members(), key=lambda kv: kv[0]))))
         else:
             arrays[p] = member
-    if lazy:
-        return LazyArrayTree(arrays, attrs)
-    tree = ArrayTree(attrs=attrs)
-    for p, member in arrays.items():
-        tree[p] = np.asarray(member[...]).reshape(member.shape)
-    return tree
+    return arrays, attrs
 
 
 def dataframe_bytes(df: pd.DataFrame) -> bytes:

@@ -385,8 +385,8 @@ def test_tuned_malloc_returns_freed_frame_arrays_to_the_os(tmp_path):
 
 
 def test_zarr_writes_reuse_one_codec_pool_and_round_trip_every_codec(tmp_path, monkeypatch):
-    """write_zarr runs on a per-thread event loop kept between calls (asyncio.run made a loop
-    and a new thread pool per frame group) and every codec spec round-trips."""
+    """write_zarr keeps its threads between calls (asyncio.run made a loop and a new thread
+    pool per frame group) and every codec spec round-trips."""
     import threading
 
     import numpy as np
@@ -415,3 +415,150 @@ def test_zarr_writes_reuse_one_codec_pool_and_round_trip_every_codec(tmp_path, m
                 assert back[k].dtype == tree[k].dtype and np.array_equal(back[k], tree[k]), (codec, k)
     with pytest.raises(ValueError):
         zarr_codec("gzip-9")
+
+
+def _zarr_files(d: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _odd_tree():
+    """Every dtype kind and shape the cache may meet: 0-d, empty, 1-byte, non-native byte
+    order, bool, complex, fixed-width bytes, datetime, nested and attribute-only groups."""
+    import numpy as np
+
+    from lampflow.artifacts import ArrayTree
+
+    rng = np.random.default_rng(7)
+    return ArrayTree({
+        "roi_0/dt3": (rng.random((6, 20, 30)) * 30).astype(np.float16),
+        "roi_0/dt3_smooth": rng.random((6, 20, 30)).astype(np.float32),
+        "roi_0/segments": np.zeros((0, 4), np.float32),
+        "roi_1/dt3": np.full((60, 3, 2), np.float16(30.0)),
+        "a/b/c/i8": rng.integers(-128, 127, (13, 4)).astype(np.int8),
+        "u16": np.arange(7, dtype=np.uint16), "be_f8": np.arange(5, dtype=">f8") / 3,
+        "scalar": np.float64(3.5), "flags": np.array([True, False, True]),
+        "names": np.array([b"ab", b"c"]), "cplx": (rng.random(3) + 1j).astype(np.complex64),
+        "i64": np.arange(130, dtype=np.int64).reshape(13, 10),
+        "specials": np.array([np.nan, np.inf, -np.inf, -0.0]),
+        "when": np.array(["2020-01-01T00:00:01"], "datetime64[s]")},
+        attrs={"": {"n_bins": 60, "orientation": "theta in [0, pi)", "dropped": {}},
+               "roi_0": {"box": [135, 0, 372, 207], "origin": [135, 0]}, "empty_group": {},
+               "g2/sub": {"k": [1.5, None]}})
+
+
+@pytest.mark.parametrize("chunk_bytes", [64 << 20, 64])
+def test_zarr_fast_path_writes_zarrs_own_files_and_reads_every_dtype_back_exactly(tmp_path, monkeypatch, chunk_bytes):
+    """write_zarr's synchronous path writes byte for byte the files zarr's own API writes
+    (so entries already on disk and new ones are one format, under the same keys), for
+    every codec, at the root and under a frame group, one chunk or (tiny CHUNK_BYTES) many
+    chunks per array; read_zarr gives back every array exactly (values, shape, native
+    dtype, writable) and every group's attrs, as zarr's own reader does."""
+    import warnings
+
+    import numpy as np
+
+    from lampflow import cache
+    from lampflow.artifacts import ArrayTree
+
+    warnings.simplefilter("ignore")           # zarr: fixed-width bytes have no v3 spec yet
+    monkeypatch.setattr(cache, "CHUNK_BYTES", chunk_bytes)
+    tree = _odd_tree()
+    for codec in ("none", "zstd-1", "blosc-lz4-5-shuffle"):
+        for group in ("", "frame_3", "a/frame_4"):
+            zarr_own, ours = tmp_path / f"{codec}-{chunk_bytes}-{group.replace('/', '_')}-zarr", tmp_path / "ours"
+            shutil.rmtree(ours, ignore_errors=True)
+            if group:                        # as the engine does: an empty root first
+                cache._run_async(cache._write_zarr_async(zarr_own, ArrayTree(), "", cache.zarr_codec(codec)))
+                cache.write_zarr(ours, ArrayTree(), codec=codec)
+            cache._run_async(cache._write_zarr_async(zarr_own, tree, group, cache.zarr_codec(codec)))
+            cache.write_zarr(ours, tree, group=group, codec=codec)
+            want, got = _zarr_files(zarr_own), _zarr_files(ours)
+            assert sorted(got) == sorted(want), (codec, group, sorted(set(got) ^ set(want)))
+            assert [k for k in want if got[k] != want[k]] == [], (codec, group)
+            if chunk_bytes == 64:
+                assert (ours / group / "i64" / "c" / "12" / "0").is_file()    # 13 one-row chunks
+
+            for store in (zarr_own, ours):
+                back = cache.read_zarr(store, group)
+                arrays, attrs = cache._read_zarr_generic(store, group)      # zarr's own reader
+                assert list(back) == list(arrays) == sorted(tree)
+                assert back.attrs == {k: v for k, v in tree.attrs.items() if v or k == ""} == attrs
+                for k, v in tree.items():
+                    b = back[k]
+                    assert b.dtype == v.dtype.newbyteorder("=") and b.shape == v.shape, (codec, k, b.dtype, b.shape)
+                    assert np.array_equal(b, v, equal_nan=v.dtype.kind in "fc"), (codec, k)
+                    assert np.array_equal(b, np.asarray(arrays[k][...]), equal_nan=v.dtype.kind in "fc"), (codec, k)
+                    assert b.flags.writeable and (b.ndim == 0 or b.flags.c_contiguous), (codec, k)
+    # rewriting a group replaces it (zarr's mode "w"), leaving its siblings alone
+    cache.write_zarr(ours, tree, group="a/frame_5")
+    cache.write_zarr(ours, ArrayTree({"x": np.ones(3)}), group="a/frame_4")
+    assert sorted(cache.read_zarr(ours, "a/frame_4")) == ["x"]
+    assert sorted(cache.read_zarr(ours, "a")) == ["frame_4/x"] + [f"frame_5/{k}" for k in sorted(tree)]
+    assert cache.read_zarr(ours, "no_such_frame") == {}
+
+
+def test_zarr_fast_path_makes_few_store_calls_and_lazy_reads_decode_on_access(tmp_path, monkeypatch):
+    """A frame of 6 arrays in 3 groups: zarr's async API made 76 store calls to write it
+    (33 reads among them) and 22 to read it; the synchronous path writes each of its 9
+    documents and 6 chunks once and reads nothing while writing. A lazy read opens only
+    the documents: an array's chunk is read and decoded when the array is first read,
+    once."""
+    import numcodecs.zstd
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from tensor_codecs import StoreCalls
+
+    from lampflow.artifacts import ArrayTree
+    from lampflow.cache import LazyArrayTree, read_zarr, write_zarr
+
+    rng = np.random.default_rng(3)
+    tree = ArrayTree(attrs={"": {"n_bins": 60}})
+    for r in range(2):
+        tree[f"roi_{r}/dt3"] = (rng.random((60, 40, 50)) * 30).astype(np.float16)
+        tree[f"roi_{r}/dt3_smooth"] = rng.random((60, 40, 50)).astype(np.float32)
+        tree[f"roi_{r}/segments"] = rng.random((5, 4)).astype(np.float32)
+        tree.group_attrs(f"roi_{r}")["box"] = [r, 0, 50, 40]
+    store = tmp_path / "t.zarr"
+    write_zarr(store, ArrayTree(), codec="zstd-1")
+    with StoreCalls() as calls:
+        write_zarr(store, tree, group="frame_0", codec="zstd-1")
+    assert dict(calls.count) == {"set_sync": 9 + 6}, dict(calls.count)
+
+    decoded = []
+    real = numcodecs.zstd.decompress
+    monkeypatch.setattr(numcodecs.zstd, "decompress", lambda *a, **k: (decoded.append(1), real(*a, **k))[1])
+    with StoreCalls() as calls:
+        lazy = read_zarr(store, "frame_0", lazy=True)
+    assert isinstance(lazy, LazyArrayTree) and sorted(lazy) == sorted(tree) and decoded == []
+    assert dict(calls.count) == {"get_sync": 1 + 2 + 6}, dict(calls.count)       # documents only
+    assert lazy.attrs["roi_1"] == {"box": [1, 0, 50, 40]}
+    # a chunk spoilt after the lazy read: only reading that array notices
+    (store / "frame_0" / "roi_0" / "dt3_smooth" / "c" / "0" / "0" / "0").write_bytes(b"not zstd")
+    with StoreCalls() as calls:
+        a = lazy["roi_1/dt3"]
+    assert dict(calls.count) == {"get_sync": 1}                                    # its one chunk
+    assert len(decoded) == 1 and np.array_equal(a, tree["roi_1/dt3"])
+    assert lazy["roi_1/dt3"] is a and len(decoded) == 1                          # decoded once
+    with pytest.raises(RuntimeError):
+        lazy["roi_0/dt3_smooth"]
+    assert np.array_equal(lazy["roi_0/segments"], tree["roi_0/segments"])
+
+
+def test_zarr_reader_falls_back_to_zarr_for_layouts_it_does_not_cover(tmp_path):
+    """Stores the cache does not write itself — a sharded array, a group with consolidated
+    metadata — are read by zarr's own API, with the same values."""
+    import numpy as np
+    import zarr
+
+    from lampflow.cache import read_zarr
+
+    data = np.arange(64 * 10, dtype=np.float32).reshape(64, 10)
+    root = zarr.open_group(tmp_path / "s.zarr", mode="w", zarr_format=3)
+    root.attrs["k"] = 1
+    a = root.create_array("g/sharded", shape=data.shape, dtype=data.dtype, chunks=(8, 10), shards=(32, 10))
+    a[...] = data
+    back = read_zarr(tmp_path / "s.zarr")
+    assert np.array_equal(back["g/sharded"], data) and back.attrs[""] == {"k": 1}
+    zarr.consolidate_metadata(tmp_path / "s.zarr")
+    assert np.array_equal(read_zarr(tmp_path / "s.zarr", lazy=True)["g/sharded"], data)
