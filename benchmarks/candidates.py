@@ -229,7 +229,7 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
         "n_unocc_elig": len(unocc_elig),
         "ms_per_frame": 1000 * float(np.mean(times)), "ms_p95": 1000 * float(np.percentile(times, 95)),
         "kept_per_frame": float(np.mean(kept_counts)), "kept_max": int(np.max(kept_counts)),
-        "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "state", "distance_m", "elevation_deg",
+        "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "state", "gain", "distance_m", "elevation_deg",
                                          "visible_fraction", "in_image", "short_px", "blob_id", "iou", "cause",
                                          "why"]],
         "_lamps": lamps, "_elig": elig, "_unocc": unocc, "_times": times, "_kept": kept_counts,
@@ -294,8 +294,19 @@ def main(argv=None) -> int:
     by_state = elig.groupby("state")["kept"].agg(["mean", "sum", "size"])
     print("pooled recall_any by lamp state (flicker: a failing tube, per-frame drops to 5–100 %): "
           + ", ".join(f"{st or '?'} {r['mean']:.4f} ({int(r['sum'])}/{int(r['size'])})" for st, r in by_state.iterrows()))
-    # the synth's visible_fraction counts rasterised pixels (capped at 1), which over-counts
-    # thin polygons: some "eligible" lamps have a good part of their emitter outside the image
+    # flickering lamps by their gain that frame (synth visibility.csv ``gain``): the lamp-frames
+    # eligible but for the gain criterion (evaluation.MIN_LIT_GAIN), so the level can be checked
+    allp = pd.concat([p["_lamps"] for p in pooled], ignore_index=True)
+    if "gain" in allp.columns and (allp["gain"] < 1).any():
+        geo = allp[eligible_lamps(allp, min_gain=0.0) & (allp["gain"] < 1)]
+        bins = pd.cut(geo["gain"], [0.0, 0.1, 0.3, 0.5, 0.7, 1.0], right=False)
+        by_gain = geo.groupby(bins, observed=True)["kept"].agg(["mean", "sum", "size"])
+        print("pooled recall_any of flickering lamp-frames by gain (eligible but for the gain): "
+              + ", ".join(f"[{b.left:.1f}, {b.right:.1f}) {r['mean']:.3f} ({int(r['sum'])}/{int(r['size'])})"
+                          for b, r in by_gain.iterrows()))
+    # surveys rendered before the synth's in-image share was exact (visible_fraction counted
+    # rasterised pixels, capped at 1) over-count thin polygons: some "eligible" lamps have a
+    # good part of their emitter outside the image (none should with newer surveys)
     out = elig["in_image"] < 0.9
     if out.any():
         print(f"pooled: {int(out.sum())} eligible lamp-frames have < 90 % of their ground-truth emitter polygon "

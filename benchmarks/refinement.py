@@ -47,6 +47,7 @@ from lampflow import chamfer  # noqa: E402
 from lampflow.artifacts import ArrayTree  # noqa: E402
 from lampflow.camera import read_camera_yaml  # noqa: E402
 from lampflow.catalogue import load_catalogue  # noqa: E402
+from lampflow.evaluation import eligible_lamps  # noqa: E402
 from lampflow.stages.refinement import refine_detections  # noqa: E402
 from lampflow.transforms import invert, pose_from_row, pose_from_tq, pose_to_row, rotation_angle_deg  # noqa: E402
 
@@ -136,8 +137,7 @@ def main() -> None:
         if fid % max(a.stride, 1):
             continue
         frame = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        v = vis[(vis.frame_id == fid) & (vis.visible_fraction >= 0.9) & (vis.distance_m <= 10)
-                & (vis.elevation_deg >= 10)]
+        v = vis[(vis.frame_id == fid) & eligible_lamps(vis)]   # ≥ 90 % visible, ≤ 10 m, ≥ 10°, lit (gain)
         if not len(v):
             continue
         T_W_C = pose_from_tq(cp[fid, 1:8])

@@ -3,9 +3,11 @@
 The ``ground_truth/`` directory of a survey (docs/CONTRACTS.md §5):
 
 * ``lamps.csv``: ``lamp_id, model_id, x, y, z, qx, qy, qz, qw, space_id`` (``T_W_O``, m).
-* ``visibility.csv``: ``frame_id, lamp_id, visible_fraction, distance_m,
+* ``visibility.csv``: ``frame_id, lamp_id, visible_fraction, gain, distance_m,
   elevation_deg, emitter_px`` (JSON list of [u, v] frame-pixel corners, in the
-  catalogue's corner order).
+  catalogue's corner order). ``gain`` (the lamp's emitter radiance that frame relative
+  to its steady radiance: < 1 in the dark frames of a flickering tube) is optional:
+  surveys rendered before it existed read as 1 (every lamp lit).
 * ``camera_poses.tum``: exact ``T_W_C`` per frame, ``t tx ty tz qx qy qz qw``.
 
 :func:`load_ground_truth` is the pipeline's ``ground_truth`` source loader. The
@@ -30,6 +32,21 @@ from .errors import InputError
 LAMP_COLUMNS = ["lamp_id", "model_id", "x", "y", "z", "qx", "qy", "qz", "qw", "space_id"]
 VISIBILITY_COLUMNS = ["frame_id", "lamp_id", "visible_fraction", "distance_m",
                       "elevation_deg", "emitter_px"]
+#: optional visibility column and the value it has when absent (older surveys: lit)
+GAIN_COLUMN, DEFAULT_GAIN = "gain", 1.0
+#: a lamp counts as lit in a frame (so it must be found) from this gain on. Why 0.5: the
+#: candidates' upper threshold T_U sits near saturation, so a lamp is reliably seen lit
+#: when its emitter saturates. The synth's emitter radiance is E_MAX = 8 (white surface
+#: = 1) × gain × its pattern (intensity × tube profile × dirt, 0.54–1), times the
+#: auto-exposure (0.62–1.07 over the 18 benchmark surveys; the synth allows 0.45–2.2)
+#: and the vignetting (≥ 0.8 in the central image): at gain 0.5 even the dimmest pattern
+#: at the lowest exposure measured is 1.07 × saturation, at 0.25 it is 0.54 ×. So 0.5
+#: makes "lit" independent of the scene's exposure; it is conservative. Measured on the
+#: flickering lamp-frames otherwise eligible (benchmarks/candidates.py recall by gain,
+#: lab+office seeds 101/202/303, 640×480 + 800×600; p90 = 90th percentile of the inner
+#: 60 % of the emitter polygon): gain < 0.1 (the synth's 0.05 "off" frames) 0/12 found,
+#: p90 172–237 (not saturated); gain 0.1–0.5 22/22 found, p90 ≥ 251; ≥ 0.5 90/90 found.
+MIN_LIT_GAIN = 0.5
 TUM_COLUMNS = ["t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 
 
@@ -40,8 +57,9 @@ class GroundTruth:
     Attributes
     ----------
     lamps : DataFrame, ``LAMP_COLUMNS`` (``T_W_O`` position m, quaternion scalar-last).
-    visibility : DataFrame, ``VISIBILITY_COLUMNS`` with ``emitter_px`` kept as the
-        JSON string; :func:`emitter_polygon` parses it.
+    visibility : DataFrame, ``VISIBILITY_COLUMNS`` plus ``gain`` (``DEFAULT_GAIN`` when
+        the file has none), ``emitter_px`` kept as the JSON string;
+        :func:`emitter_polygon` parses it.
     camera_poses : DataFrame ``frame_id, t, tx, ty, tz, qx, qy, qz, qw`` (``T_W_C``);
         ``frame_id`` is the 0-based line index of the TUM file (one line per frame).
     """
@@ -98,6 +116,13 @@ def load_ground_truth(path: str | Path) -> tuple[GroundTruth, list[Path]]:
     lamps = _read_csv(files[0], LAMP_COLUMNS)
     vis = _read_csv(files[1], VISIBILITY_COLUMNS)
     vis["frame_id"] = vis["frame_id"].astype(np.int64)
+    if GAIN_COLUMN not in vis.columns:
+        vis[GAIN_COLUMN] = DEFAULT_GAIN
+    gain = pd.to_numeric(vis[GAIN_COLUMN], errors="coerce")
+    bad = np.flatnonzero(~(gain >= 0))          # NaN (unparsable or empty) or negative
+    if len(bad):
+        raise InputError(files[1], GAIN_COLUMN, "expected a number ≥ 0", int(bad[0]) + 2)
+    vis[GAIN_COLUMN] = gain.astype(float)
     for i, s in enumerate(vis["emitter_px"]):
         try:
             pts = np.asarray(json.loads(s), float)
@@ -183,7 +208,8 @@ def match_candidates(candidates: pd.DataFrame, visibility: pd.DataFrame,
     polygon most (IoU ≥ ``min_iou``, one-to-one). Returns
 
     * ``lamps``: one row per ground-truth lamp of the frame with ``lamp_id,
-      visible_fraction, distance_m, elevation_deg, blob_id`` (-1 if unmatched),
+      visible_fraction, gain`` (``DEFAULT_GAIN`` when ``visibility`` has none),
+      ``distance_m, elevation_deg, blob_id`` (-1 if unmatched),
       ``iou, corner_error_px`` (fit error, any correspondence) and ``kept``
       (the blob has at least one kept hypothesis);
     * ``blobs``: one row per blob with ``blob_id, lamp_id`` ("" = distractor),
@@ -202,6 +228,7 @@ def match_candidates(candidates: pd.DataFrame, visibility: pd.DataFrame,
     lamp_out = []
     for j, (_, row) in enumerate(visibility.reset_index(drop=True).iterrows()):
         rec = {"lamp_id": row["lamp_id"], "visible_fraction": float(row["visible_fraction"]),
+               "gain": float(row.get(GAIN_COLUMN, DEFAULT_GAIN)),
                "distance_m": float(row["distance_m"]), "elevation_deg": float(row["elevation_deg"]),
                "blob_id": -1, "iou": 0.0, "corner_error_px": float("nan"), "kept": False}
         if j in by_gt:
@@ -214,7 +241,7 @@ def match_candidates(candidates: pd.DataFrame, visibility: pd.DataFrame,
         max_iou = max((polygon_iou(poly, g) for g in gt_polys), default=0.0)
         lamp_id = visibility["lamp_id"].iloc[by_blob[i]] if i in by_blob else ""
         blob_out.append({"blob_id": blob_id, "lamp_id": str(lamp_id), "max_iou": max_iou, "kept": kept})
-    lamps = pd.DataFrame(lamp_out, columns=["lamp_id", "visible_fraction", "distance_m",
+    lamps = pd.DataFrame(lamp_out, columns=["lamp_id", "visible_fraction", "gain", "distance_m",
                                             "elevation_deg", "blob_id", "iou",
                                             "corner_error_px", "kept"])
     blobs = pd.DataFrame(blob_out, columns=["blob_id", "lamp_id", "max_iou", "kept"])
@@ -235,10 +262,13 @@ def precision_recall(n_true_positive: int, n_predicted: int, n_ground_truth: int
 
 
 def eligible_lamps(lamps: pd.DataFrame, min_visible: float = 0.9, max_distance_m: float = 10.0,
-                   min_elevation_deg: float = 10.0) -> pd.Series:
-    """Boolean mask of lamps the candidate stage must find (issue 5: ≥ 90 % visible, ≤ 10 m, ≥ 10°)."""
+                   min_elevation_deg: float = 10.0, min_gain: float = MIN_LIT_GAIN) -> pd.Series:
+    """Boolean mask of lamps the candidate stage must find (issue 5: ≥ 90 % visible, ≤ 10 m, ≥ 10°),
+    lit in that frame (``gain`` ≥ ``min_gain``, see :data:`MIN_LIT_GAIN`; a table without
+    ``gain``, or a missing value, counts as lit)."""
+    gain = lamps[GAIN_COLUMN].fillna(DEFAULT_GAIN) if GAIN_COLUMN in lamps.columns else DEFAULT_GAIN
     return ((lamps["visible_fraction"] >= min_visible) & (lamps["distance_m"] <= max_distance_m)
-            & (lamps["elevation_deg"] >= min_elevation_deg))
+            & (lamps["elevation_deg"] >= min_elevation_deg) & (gain >= min_gain))
 
 
 # --------------------------------------------------------------------------- reports (issue 9)
@@ -283,7 +313,7 @@ def match_detections(detections: pd.DataFrame, gt: GroundTruth, catalogue, camer
     ``min_iou``), so a detection of a partly visible lamp is not a false detection.
     A lamp is *eligible* — it should have been found, so it counts as missed when it
     is not — when :func:`eligible_lamps` says so (``min_visible``, ``max_distance_m``,
-    ``min_elevation_deg``).
+    ``min_elevation_deg``) and the lamp is lit in that frame (``gain``, :data:`MIN_LIT_GAIN`).
 
     Returns
     -------
@@ -291,7 +321,7 @@ def match_detections(detections: pd.DataFrame, gt: GroundTruth, catalogue, camer
         ``frame_id, det_id, model_id, accepted, score, distance_m, elevation_deg,
         gt_lamp_id`` ('' = no lamp), ``gt_model_id, iou, correct`` (matched and same model).
     lamps : one row per (evaluated frame, visible ground-truth lamp): ``frame_id,
-        lamp_id, model_id, visible_fraction, distance_m, elevation_deg, eligible,
+        lamp_id, model_id, visible_fraction, gain, distance_m, elevation_deg, eligible,
         det_id`` (-1 = not detected), ``det_model_id`` ('' when not detected), ``iou``.
     """
     frame_ids = sorted({int(f) for f in frame_ids})
@@ -335,6 +365,8 @@ def match_detections(detections: pd.DataFrame, gt: GroundTruth, catalogue, camer
         "frame_id": vis_frames, "lamp_id": vis["lamp_id"].to_numpy(),
         "model_id": np.array([model_of.get(l, "") for l in vis["lamp_id"]], dtype=object).astype(str),
         "visible_fraction": vis["visible_fraction"].to_numpy(float),
+        "gain": (vis[GAIN_COLUMN].fillna(DEFAULT_GAIN).to_numpy(float) if GAIN_COLUMN in vis.columns
+                 else np.full(len(vis), DEFAULT_GAIN)),
         "distance_m": vis["distance_m"].to_numpy(float), "elevation_deg": vis["elevation_deg"].to_numpy(float),
         "eligible": vis["eligible"].to_numpy(bool), "det_id": lamp_det,
         "det_model_id": lamp_det_model.astype(str), "iou": lamp_iou})

@@ -89,3 +89,54 @@ def test_match_candidates_and_rates():
     assert recall(lamps["kept"][eligible_lamps(lamps)]) == 1.0
     assert precision_recall(1, 2, 4) == (0.5, 0.25)
     assert np.isnan(recall([]))
+
+
+def test_gain_column_is_read_and_optional(tmp_path):
+    gt, _ = load_ground_truth(write_gt(tmp_path / "old"))              # a survey without the column
+    assert gt.visibility["gain"].tolist() == [1.0]
+    root = write_gt(tmp_path / "new")
+    (root / "visibility.csv").write_text(
+        "frame_id,lamp_id,visible_fraction,gain,distance_m,elevation_deg,emitter_px\n"
+        '0,L0,1.0,0.05,3.2,40.0,"[[10, 10], [50, 10], [50, 20], [10, 20]]"\n'
+        '1,L0,1.0,0.93,3.2,40.0,"[[10, 10], [50, 10], [50, 20], [10, 20]]"\n')
+    gt, _ = load_ground_truth(root)
+    assert gt.visibility["gain"].tolist() == [0.05, 0.93]
+    for bad in ("-0.2", "dark", ""):
+        (root / "visibility.csv").write_text(
+            "frame_id,lamp_id,visible_fraction,gain,distance_m,elevation_deg,emitter_px\n"
+            '0,L0,1.0,0.5,3.2,40.0,"[[10, 10], [50, 10], [50, 20], [10, 20]]"\n'
+            f'1,L0,1.0,{bad},3.2,40.0,"[[10, 10], [50, 10], [50, 20], [10, 20]]"\n')
+        with pytest.raises(InputError) as e:
+            load_ground_truth(root)
+        assert e.value.field == "gain" and e.value.line == 3, bad
+
+
+def test_eligible_lamps_must_be_lit():
+    """A lamp in a dark frame of its flicker (gain < MIN_LIT_GAIN) is not one the stages must
+    find; tables without a gain (older surveys) or with a missing value count as lit."""
+    from lampflow.evaluation import MIN_LIT_GAIN
+    assert MIN_LIT_GAIN == 0.5
+    lamps = pd.DataFrame({"visible_fraction": [1.0] * 5 + [0.8], "distance_m": [3.0] * 6,
+                          "elevation_deg": [40.0] * 6, "gain": [1.0, 0.5, 0.49, 0.05, np.nan, 1.0]})
+    assert eligible_lamps(lamps).tolist() == [True, True, False, False, True, False]
+    assert eligible_lamps(lamps, min_gain=0.0).tolist() == [True] * 5 + [False]
+    assert eligible_lamps(lamps.drop(columns="gain")).tolist() == [True] * 5 + [False]
+
+
+def test_matching_tables_carry_the_gain(tmp_path):
+    from lampflow.evaluation import match_detections
+    vis = pd.DataFrame({"frame_id": [0, 0], "lamp_id": ["L0", "L1"], "visible_fraction": [1.0, 1.0],
+                        "gain": [0.05, 1.0], "distance_m": [3.0, 3.0], "elevation_deg": [40.0, 40.0],
+                        "emitter_px": [json.dumps(SQUARE.tolist()), json.dumps((SQUARE + [50, 0]).tolist())]})
+    cands = pd.DataFrame({"blob_id": [0], "model_id": ["m"], "corners_px": [json.dumps(SQUARE.tolist())],
+                          "kept": [False]})
+    lamps, _ = match_candidates(cands, vis)
+    assert lamps["gain"].tolist() == [0.05, 1.0]
+    assert eligible_lamps(lamps).tolist() == [False, True]
+    lamps, _ = match_candidates(cands, vis.drop(columns="gain"))
+    assert lamps["gain"].tolist() == [1.0, 1.0]
+    root = write_gt(tmp_path / "gt")
+    vis.to_csv(root / "visibility.csv", index=False)
+    gt, _ = load_ground_truth(root)
+    _, sightings = match_detections(None, gt, None, None, [0])
+    assert sightings["gain"].tolist() == [0.05, 1.0] and sightings["eligible"].tolist() == [False, True]

@@ -192,7 +192,7 @@ def test_sensor_poses_reproduce_camera_poses_within_noise(demo):
     assert n_checked >= 2
 
 
-# ------------------------------------------------------------------ louvred luminaire (model_4)
+# ------------------------------------------------------------------ ground-truth visibility and gain
 def _look_at(eye, target):
     from lampflow.transforms import make_pose
     z = np.asarray(target, float) - eye
@@ -202,26 +202,112 @@ def _look_at(eye, target):
     return make_pose(np.c_[x, np.cross(z, x), z], eye)
 
 
-def test_louvre_blades_occlude_the_recessed_emitter():
-    """model_4's emitter is its reflector 40 mm up the cavity: the 15 transverse blades and the
-    cavity walls in front of it hide part of it (a louvred luminaire), model_1's diffuser is flush.
-    The ground-truth visible fraction does not count the luminaire's own louvres as occlusion,
-    but is 0 below the cut-off angle, where the cavity hides the whole reflector."""
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def hall():
+    """A plain 10×24×8 m hall with four model_1 and one model_4 (long axes along x), built
+    with the first seed that gives a flickering model_1 with dark and bright frames, a
+    healthy model_1 and a healthy model_4: the views below need room (far, low views)."""
     from lampflow.camera import read_camera_yaml
+    from lampflow.synth.build import build_room
     from lampflow.synth.renderer import SceneRenderer
-    from lampflow.synth.scenes import SCENE_BUILDERS
-    from lampflow.synth.survey import _scene_rng
+    from lampflow.synth.scenes import LampSlot, Room, SceneSpec, _rect
     cat, _ = load_catalogue(DEFAULT_CATALOGUE)
     cam = read_camera_yaml(Path(__file__).resolve().parent.parent / "examples" / "demo" / "camera.yaml")
-    r = SceneRenderer(SCENE_BUILDERS["demo"](_scene_rng("demo", 0, 1)), cat, cam, _scene_rng("demo", 0, 3), 1)
+    room = Room("Space_hall", "Hall", _rect(0, 0, 10, 24), 0.0, 8.0, "plaster")
+    slots = [LampSlot("model_1", 5.0, y, 0.0, room.id, 0.5) for y in (4.0, 8.0, 12.0, 16.0)]
+    slots.append(LampSlot("model_4", 5.0, 20.0, 0.0, room.id, 0.5))
+    spec = SceneSpec("hall", [room], slots, [], [], [(5.0, 2.0, 0.0), (5.0, 22.0, 0.0)], 16)
+    n = 16
+    for seed in range(400):
+        # the renderer draws the room first, then the lamps, from this generator
+        rng = np.random.default_rng(seed)
+        build_room(MeshBuilder(), room, rng)
+        lamps, _ = build_lamps(MeshBuilder(), spec, cat, rng, n)
+        flick = [l for l in lamps if l.state == "flicker" and l.flicker.min() <= 0.1 and l.flicker.max() >= 0.9]
+        if flick and lamps[4].state == "healthy" and any(l.state == "healthy" for l in lamps[:4]):
+            return SceneRenderer(spec, cat, cam, np.random.default_rng(seed), n), cam
+    pytest.fail("no seed gives the lamp states the tests need")
+
+
+def _view(r, lamp, dist, elev_deg, horiz, frame_id=0, yaw_deg=0.0):
+    """Render frame ``frame_id`` from ``dist`` m away along unit horizontal ``horiz``, ``elev_deg``
+    below the lamp, looking at it (camera turned by ``yaw_deg`` about its y axis)."""
+    from scipy.spatial.transform import Rotation
+    c = lamp.T_W_O[:3, 3]
+    e = np.radians(elev_deg)
+    T = _look_at(c + dist * (np.cos(e) * np.asarray(horiz) - np.sin(e) * UP), c)
+    T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()
+    frame, rows, _ = r.render(frame_id, T, np.zeros(2), 1 / 30, np.random.default_rng(frame_id))
+    return frame, next((x for x in rows if x["lamp_id"] == lamp.lamp_id), None), rows
+
+
+def _emitter_mask(frame, row, inset=1.0):
+    px = np.array(json.loads(row["emitter_px"]))
+    c = px.mean(0)
+    mask = np.zeros(frame.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round((c + inset * (px - c)) * 16).astype(np.int32)], 1, shift=4)
+    return mask.astype(bool), px
+
+
+def test_flickering_lamp_dark_frames_carry_their_gain_and_are_not_eligible(hall):
+    """The per-frame flicker multiplier is the row's ``gain``; a dark frame's lamp is not
+    saturated in the image and is not eligible (evaluation.MIN_LIT_GAIN), a bright one is;
+    a table without the column (older surveys) keeps every lamp lit."""
+    from lampflow.evaluation import MIN_LIT_GAIN, eligible_lamps
+    r, _ = hall
+    lamp = next(l for l in r.lamps if l.state == "flicker" and l.flicker.min() <= 0.1)
+    ax = lamp.T_W_O[:3, 0]
+    bright, dark = int(np.argmax(lamp.flicker)), int(np.argmin(lamp.flicker))
     out = {}
-    for model, view_deg in (("model_1", 35.0), ("model_4", 35.0), ("model_4", 8.0)):
+    for fid in (bright, dark, bright):      # bright again: the auto-exposure did not make the difference
+        frame, row, rows = _view(r, lamp, 3.0, 40.0, np.cross(UP, ax), fid)
+        assert row["gain"] == pytest.approx(lamp.flicker[fid], abs=1e-4)
+        assert all(x["gain"] == 1.0 for x in rows if x["lamp_id"] != lamp.lamp_id)   # steady lamps
+        mask, _ = _emitter_mask(frame, row, 0.6)
+        out.setdefault(fid, []).append((row, float(np.percentile(frame[mask], 90))))
+    (row_b, p_b), (row_d, p_d) = out[bright][-1], out[dark][0]
+    print("flicker: gain, p90 of the inner emitter:", [(r_["gain"], p) for v in out.values() for r_, p in v])
+    assert row_b["gain"] >= 0.9 and row_d["gain"] <= 0.1 < MIN_LIT_GAIN
+    assert min(p for _, p in out[bright]) >= 250 and p_d < 235, (out, p_d)    # saturated / not
+    assert row_b["visible_fraction"] > 0.9 and row_d["visible_fraction"] == row_b["visible_fraction"]
+    tab = pd.DataFrame([row_b, row_d])
+    assert eligible_lamps(tab).tolist() == [True, False]
+    assert eligible_lamps(tab.drop(columns="gain")).tolist() == [True, True]
+
+
+def _louvre_fraction(lamp, eye):
+    """Expected seen fraction of model_4's reflector for an eye in the vertical plane of its
+    long axis: 16 cells between 15 transverse blades (1.23 m, 2 mm thick, 40 mm deep,
+    scripts/make_catalogue_meshes.py); of a cell's reflector strip the eye sees its width
+    minus depth·cot(elevation); cells weighted by their solid angle from the eye."""
+    from lampflow.transforms import invert, transform_points
+    e = transform_points(invert(lamp.T_W_O), np.asarray(eye, float)[None])[0]   # frame O: +z to the floor
+    L, nb, t, H = 1.23, 15, 0.002, 0.040
+    pitch = L / (nb + 1)
+    seen = total = 0.0
+    for k in range(nb + 1):
+        dx, dz = abs(e[0] - (-L / 2 + (k + 0.5) * pitch)), e[2] + H
+        w = dz / np.hypot(dx, dz) ** 3
+        seen += w * max(0.0, pitch - t - H * dx / dz)
+        total += w * pitch
+    return seen / total
+
+
+def test_louvre_blades_occlude_the_recessed_emitter(hall):
+    """model_4's emitter is its reflector 40 mm up the cavity: the 15 transverse blades and the
+    cavity walls in front of it hide part of it (a louvred luminaire), model_1's diffuser is flush.
+    The ground-truth visible fraction is the part of that lit surface the camera sees: ≈ 1 from
+    below, what the blades let through at 35° (as the cell geometry says), 0 below the cut-off."""
+    r, _ = hall
+    out = {}
+    for model, view_deg, dist in (("model_1", 35.0, 1.6), ("model_4", 35.0, 1.6), ("model_4", 8.0, 4.0),
+                                  ("model_4", 88.0, 4.0)):
         lamp = next(lp for lp in r.lamps if lp.model_id == model and lp.state == "healthy")
-        c, ax = lamp.T_W_O[:3, 3], lamp.T_W_O[:3, 0]
-        e = np.radians(view_deg)    # seen along the lamp's long axis, this far above the emitter plane
-        T_W_C = _look_at(c + 1.6 * (np.cos(e) * ax - np.sin(e) * np.array([0, 0, 1.0])), c)
-        frame, rows, _ = r.render(0, T_W_C, np.zeros(2), 1 / 30, np.random.default_rng(0))
-        row = next(x for x in rows if x["lamp_id"] == lamp.lamp_id)
+        ax = lamp.T_W_O[:3, 0]
+        frame, row, _ = _view(r, lamp, dist, view_deg, ax)
         px = np.array(json.loads(row["emitter_px"]))
         # intensity along the emitter's centre line (short-side midpoints, 8 % inset)
         a, b = (px[0] + px[3]) / 2, (px[1] + px[2]) / 2
@@ -231,14 +317,56 @@ def test_louvre_blades_occlude_the_recessed_emitter():
                          line[:, 1].astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR)[0]
         bright = prof >= 235
         dark_runs = int(np.sum(bright[:-1] & ~bright[1:]))        # bright → dark transitions
-        mask = np.zeros(frame.shape, np.uint8)
-        cv2.fillPoly(mask, [np.round(px * 16).astype(np.int32)], 1, shift=4)
-        lit = float((frame[mask.astype(bool)] >= 235).mean())
-        out[model, view_deg] = (dark_runs, row["visible_fraction"], lit)
-    n1, vis1, lit1 = out["model_1", 35.0]
-    n4, vis4, lit4 = out["model_4", 35.0]
-    _, vis_low, lit_low = out["model_4", 8.0]
+        mask, _ = _emitter_mask(frame, row)
+        lit = float((frame[mask] >= 235).mean())
+        e = np.radians(view_deg)
+        eye = lamp.T_W_O[:3, 3] + dist * (np.cos(e) * ax - np.sin(e) * UP)
+        out[model, view_deg] = (dark_runs, row["visible_fraction"], lit, _louvre_fraction(lamp, eye))
+    n1, vis1, lit1, _ = out["model_1", 35.0]
+    n4, vis4, lit4, exp4 = out["model_4", 35.0]
+    _, vis_low, lit_low, _ = out["model_4", 8.0]
+    _, vis_up, lit_up, exp_up = out["model_4", 88.0]
     assert n1 == 0 and vis1 > 0.95 and lit1 > 0.9                # a flush opal diffuser: one lit area
-    assert n4 >= 10 and lit4 < 0.75                              # blades across the lit reflector
-    assert vis4 > 0.95                                           # nothing else hides it
-    assert vis_low == 0.0 and lit_low < 0.02                     # below the cut-off: no lit surface
+
+    print("louvre views (dark_runs, visible_fraction, lit share, expected):", out)
+    assert n4 >= 8 and lit4 < 0.75                              # blades across the lit reflector
+    assert 0.1 < exp4 < 0.5 and vis4 == pytest.approx(exp4, abs=0.06), out   # ... and in the ground truth
+    assert vis_low < 0.02 and lit_low < 0.02                     # below the cut-off: no lit surface
+    assert vis_up > 0.9 and vis_up == pytest.approx(exp_up, abs=0.04) and lit_up > 0.85, out   # seen from below
+
+
+def test_thin_emitter_cut_by_the_image_border_is_not_counted_visible(hall):
+    """A far model_1 seen across (a band ≈ 3 px tall) with 15 % of its polygon beyond the image
+    border: its visible fraction drops by that share (the same rays, the camera only turned),
+    so it is below 0.9 while the whole band is above it. Counting the band's rasterised
+    pixels instead gave 1.0 for both (a 3 px band covers ~4 px rows)."""
+    from shapely.geometry import Polygon, box
+    r, cam = hall
+    # a healthy model_1 and the side to see it from with the camera still in the hall
+    reach = 13.8 * np.cos(np.radians(30))
+    lamp, across = next((lp, sgn * np.cross(UP, lp.T_W_O[:3, 0])) for lp in r.lamps for sgn in (1, -1)
+                        if lp.model_id == "model_1" and lp.state == "healthy"
+                        and 0.5 < lp.T_W_O[1, 3] + sgn * reach * np.cross(UP, lp.T_W_O[:3, 0])[1] < 23.5)
+    image = box(-0.5, -0.5, cam.width - 0.5, cam.height - 0.5)
+
+    def inside(row):
+        if row is None:                                           # wholly outside: no row
+            return 0.0
+        P = Polygon(json.loads(row["emitter_px"]))
+        return P.intersection(image).area / P.area
+
+    _, full, _ = _view(r, lamp, 13.8, 30.0, across)
+    px = np.array(json.loads(full["emitter_px"]))
+    short = np.linalg.norm(np.roll(px, -1, 0) - px, axis=1).min()
+    assert 2.0 < short < 4.5 and inside(full) == 1.0
+    lo, hi = 0.0, 40.0                                            # turn until 15 % is outside
+    for _ in range(30):
+        yaw = 0.5 * (lo + hi)
+        _, cut, _ = _view(r, lamp, 13.8, 30.0, across, yaw_deg=yaw)
+        lo, hi = (yaw, hi) if inside(cut) > 0.85 else (lo, yaw)
+    f = inside(cut)
+    assert f == pytest.approx(0.85, abs=0.01)
+    print("thin band: short side", short, "px; full", full["visible_fraction"], "cut", cut["visible_fraction"], "inside", f)
+    assert full["visible_fraction"] >= 0.9
+    assert cut["visible_fraction"] < 0.9
+    assert cut["visible_fraction"] == pytest.approx(f * full["visible_fraction"], abs=0.04)

@@ -455,12 +455,6 @@ def build_lamps(mb: MeshBuilder, spec, catalogue, rng, n_frames: int):
         # the lit (rendered) emitter polygon, world: the ground-truth visible fraction is
         # measured on it (louvres and cavity walls in front of a recessed emitter hide it)
         lamp.extra["lit_W"] = transform_points(T_W_O, corners_O + [0.0, 0.0, z_e * scale[2]])
-        if z_e < -1e-4:
-            # a recessed emitter: the luminaire's own triangles (housing + emitter), world, so
-            # the renderer can tell how much of the lit polygon the luminaire itself hides
-            # (louvres, cavity walls); flush emitters keep the plain visible fraction
-            lamp.extra["self_tris_W"] = np.concatenate(
-                [transform_points(T_render, housing.vertices)[housing.faces], tris_W]).astype(np.float32)
         if state == "flicker":
             # a failing tube: mostly on, with frame-to-frame drops (30 fps samples a 100 Hz flicker)
             f = np.clip(1 - np.abs(rng.normal(0, 0.35, n_frames)), 0.08, 1.0)

@@ -1,27 +1,38 @@
 """Frame rendering of a synthetic scene, with per-frame ground truth.
 
 One flat-shaded render per frame (through the shared :mod:`lampflow.render`, EGL)
-gives the radiance channels (see :mod:`lampflow.synth.build`) and the depth buffer.
+gives the radiance channels (see :mod:`lampflow.synth.build`) and the depth buffer;
+a depth-only render (pixel-centre depth) gives the ground truth's occlusion test.
 Post-processing adds specular lamp reflections on glossy planes and the camera
 effects (:mod:`lampflow.synth.effects`).
 
-Ground truth per frame and lamp (docs/CONTRACTS.md §5): ``visible_fraction`` =
-pixels of the rendered emitter polygon that are inside the output image and not
-occluded (depth buffer vs the emitter plane's depth along each pixel ray, 3 mm + 0.1 %
-tolerance), divided by the polygon's full projected area; ``distance_m`` = camera
-centre to emitter centre; ``elevation_deg`` = angle of the line of sight above the
-(horizontal) ceiling plane. The polygon is the emitter as rendered: the catalogue
-polygon, or for a luminaire whose emissive surface is recessed behind louvres
-(model_4: the reflector 40 mm up the cavity, ``build._emissive_depth``) that surface.
-For such a recessed emitter the fraction is relative to the part of the polygon the
-luminaire itself does not hide (a depth render of those luminaires alone): its own
-louvre blades and cavity walls do not lower it, other objects and the image border
-do; one whose louvres/cavity hide ≥ 98 % of its lit surface (seen below the cut-off
-angle) gets 0. ``emitter_px`` = the catalogue emitter corners, in
-catalogue order, projected with the exact pose and the camera's distortion (they
-may fall outside the image). A row is written for every lamp whose emitter is in
-front of the camera and overlaps the image (visible_fraction may be 0: occluded);
-a lamp partly behind the camera plane (a corner with z < 5 cm) gets no row.
+Ground truth per frame and lamp (docs/CONTRACTS.md §5): ``visible_fraction`` = the
+part of the lit emitter polygon the camera sees in the output image: (area of the
+polygon inside the output image) / (its full area), computed exactly on the polygon
+(shapely; the image border mapped onto the render canvas through the distortion),
+times the share of the polygon's pixels (those whose centre it contains) that are not
+occluded. A pixel is not occluded when the depth at its centre (a depth-only render:
+the colour pass's depth is one multisample's, ≈ 0.4 px off) is not nearer than the
+emitter plane along its ray by more than 1 mm + 2e-5·z² (the depth buffer's
+resolution with a wide margin). The border term is geometric because a pixel count
+over-counts thin polygons: a 3 px band touches 4–5 pixel rows (lab s202 L018 showed
+1.0 with 15 % outside); the pixels by centre estimate the area without bias. The
+polygon is the emitter as rendered: the catalogue polygon, or for a luminaire whose
+emissive surface is recessed behind louvres (model_4: the reflector 40 mm up the
+cavity, ``build._emissive_depth``) that surface, so its own louvre blades and cavity
+walls count as occlusion like any other object: ≈ 0.95 seen from straight below (the
+2 mm blades), what the blades let through between (≈ 0.35 at 35° along the lamp
+from 1.6 m), 0 below the cut-off (≈ 28° above the emitter plane along the lamp,
+≈ 14° across it); a flush emitter's own bezel likewise hides a strip at grazing views.
+``gain`` = the lamp's emitter radiance in that frame relative
+to its own steady radiance (the flicker multiplier of a failing tube,
+``LampInstance.flicker``, 0.05–1; 1 for every steady lamp, dim ones included).
+``distance_m`` = camera centre to emitter centre; ``elevation_deg`` = angle of the
+line of sight above the (horizontal) ceiling plane. ``emitter_px`` = the catalogue
+emitter corners, in catalogue order, projected with the exact pose and the camera's
+distortion (they may fall outside the image). A row is written for every lamp whose
+emitter is in front of the camera and overlaps the image (visible_fraction may be 0:
+occluded); a lamp partly behind the camera plane (a corner with z < 5 cm) gets no row.
 """
 from __future__ import annotations
 
@@ -29,6 +40,8 @@ import json
 
 import cv2
 import numpy as np
+from shapely import contains_xy
+from shapely.geometry import Polygon
 
 from .. import render as shared_render
 from ..camera import Camera
@@ -86,13 +99,16 @@ class SceneRenderer:
         uv = uv.reshape(Hr, Wr, 2)
         self.valid = (uv[..., 0] >= -0.5) & (uv[..., 0] < cam.width - 0.5) & \
                      (uv[..., 1] >= -0.5) & (uv[..., 1] < cam.height - 0.5)
-        # the recessed-emitter luminaires alone (depth only): what each hides of its own lit polygon
-        own = [lp.extra["self_tris_W"] for lp in self.lamps if "self_tris_W" in lp.extra]
-        self.self_scene = None
-        if own:
-            self.self_scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[0, 0, 0])
-            self.self_scene.add(pyrender.Mesh([pyrender.Primitive(
-                positions=np.concatenate(own).reshape(-1, 3), material=material(0, 0), mode=4)]))
+        # the output image's area on the canvas (its border undistorted): the exact in-image
+        # part of an emitter polygon (visibility)
+        W, H = cam.width, cam.height
+        t = np.linspace(0.0, 1.0, 129)[:-1]
+        border = np.concatenate([np.c_[-0.5 + t * W, np.full_like(t, -0.5)],
+                                 np.c_[np.full_like(t, W - 0.5), -0.5 + t * H],
+                                 np.c_[W - 0.5 - t * W, np.full_like(t, H - 0.5)],
+                                 np.c_[np.full_like(t, -0.5), H - 0.5 - t * H]])
+        canvas = cv2.undistortPoints(border.reshape(-1, 1, 2), cam.K, cam.dist, P=K).reshape(-1, 2)
+        self.image_poly = Polygon(canvas).buffer(0)
         self.vignette = effects.vignetting_map(cam.width, cam.height)
         self.ae = effects.AutoExposure(target=0.47 * spec.exposure_bias)
         self.nominal_corners = {m.id: m.emitter_corners for m in catalogue}
@@ -159,17 +175,14 @@ class SceneRenderer:
         return out
 
     def visibility(self, frame_id: int, T_W_C: np.ndarray, depth: np.ndarray) -> list[dict]:
-        """Ground-truth rows (CONTRACTS §5 visibility.csv) of one frame."""
+        """Ground-truth rows (CONTRACTS §5 visibility.csv) of one frame; ``depth``: the render
+        canvas's depth sampled at the pixel centres (``lampflow.render.render(depth_only=True)``)."""
         rows = []
-        depth_self = None
-        if self.self_scene is not None:
-            _, depth_self = shared_render.render(self.self_scene, self.rcam, T_W_C, depth_only=True,
-                                                 znear=0.1, zfar=80.0)
         T_C_W = invert(T_W_C)
         K = self.rcam.K
         Hr, Wr = depth.shape
         cpos = T_W_C[:3, 3]
-        for lamp in self.lamps:
+        for li, lamp in enumerate(self.lamps):
             # the lit polygon: the emitter as rendered (recessed behind louvres for model_4)
             pc = transform_points(T_C_W, lamp.extra.get("lit_W", lamp.emitter_W))
             if np.any(pc[:, 2] < 0.05):
@@ -184,25 +197,32 @@ class SceneRenderer:
                 continue
             x0, y0 = max(int(np.floor(x.min())), 0), max(int(np.floor(y.min())), 0)
             x1, y1 = min(int(np.ceil(x.max())) + 1, Wr), min(int(np.ceil(y.max())) + 1, Hr)
-            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.fillPoly(mask, [np.round((uv - [x0, y0]) * 16).astype(np.int32)], 1, shift=4)
-            inview = mask.astype(bool) & self.valid[y0:y1, x0:x1]
+            # the polygon's pixels: those whose centre it contains (their count estimates its
+            # area without bias; cv2.fillPoly's also take the pixels its edges cross, which
+            # over-counts thin polygons and looks past their edges at the bezel)
+            P = Polygon(uv).buffer(0)
+            gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+            mask = contains_xy(P, gx, gy)
+            if not (mask & self.valid[y0:y1, x0:x1]).any():     # thinner than a pixel: its crossed pixels
+                m8 = np.zeros((y1 - y0, x1 - x0), np.uint8)
+                cv2.fillPoly(m8, [np.round((uv - [x0, y0]) * 16).astype(np.int32)], 1, shift=4)
+                mask = m8.astype(bool)
+            inview = mask & self.valid[y0:y1, x0:x1]
             if not inview.any():
                 continue
             if float(n_C @ p0) < 0:     # the emitting side faces the camera
                 rays = self.rays[y0:y1, x0:x1]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     zplane = float(n_C @ p0) / (rays @ n_C)
-                tol = 0.003 + 0.001 * zplane
+                # the depth buffer's resolution (24 bit, znear 0.1 m: z²·6e-7) with a wide margin;
+                # and no more: a luminaire's own blades and bezel, millimetres in front of its lit
+                # surface, must hide it
+                tol = 0.001 + 2e-5 * zplane ** 2
                 d = depth[y0:y1, x0:x1]
                 seen = inview & (d > 0) & (d >= zplane - tol)
-                own = 1.0
-                if "self_tris_W" in lamp.extra:
-                    # the part of a recessed lit polygon its own louvres and cavity walls let through
-                    ds = depth_self[y0:y1, x0:x1]
-                    on = mask.astype(bool)
-                    own = float((on & (ds > 0) & (ds >= zplane - tol)).sum()) / max(float(on.sum()), 1.0)
-                vis = min(1.0, float(seen.sum()) / max(area * own, 1.0)) if own >= 0.02 else 0.0
+                # in-image part exact on the polygon; the occluded share from the pixels
+                inside = float(P.intersection(self.image_poly).area / P.area) if P.area > 0 else 0.0
+                vis = min(1.0, inside * float(seen.sum()) / float(inview.sum()))
             else:
                 vis = 0.0
             dvec = lamp.T_W_O[:3, 3] - cpos
@@ -210,6 +230,7 @@ class SceneRenderer:
             elev = float(np.degrees(np.arcsin(np.clip(dvec[2] / max(dist, 1e-9), -1, 1))))
             px = self.cam.project(T_C_O, self.nominal_corners[lamp.model_id])
             rows.append({"frame_id": frame_id, "lamp_id": lamp.lamp_id, "visible_fraction": round(vis, 4),
+                         "gain": round(self._lamp_gain(li, frame_id), 4),
                          "distance_m": round(dist, 4), "elevation_deg": round(elev, 3),
                          "emitter_px": json.dumps([[round(float(a), 2), round(float(b), 2)] for a, b in px])})
         return rows
@@ -232,4 +253,8 @@ class SceneRenderer:
         img = effects.bloom(img * gain)
         img = img * self.vignette
         frame = effects.sensor(img, rng)
-        return frame, self.visibility(frame_id, T_W_C, depth), gain
+        # the ground truth needs depth at the pixel centres: the colour pass's depth is one
+        # multisample's, ≈ 0.4 px off (lampflow.render), which on an oblique emitter is
+        # several mm (the blades of a louvre in front of the reflector would count as seen)
+        _, depth_c = shared_render.render(self.scene, self.rcam, T_W_C, depth_only=True, znear=0.1, zfar=80.0)
+        return frame, self.visibility(frame_id, T_W_C, depth_c), gain

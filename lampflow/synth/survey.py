@@ -177,7 +177,7 @@ def write_survey(scene: str, out: str | Path, seed: int = 0, frames: int | None 
                           **{k: round(float(v), 6) for k, v in zip(("x", "y", "z", "qx", "qy", "qz", "qw"), tq)},
                           "space_id": lamp.space_id})
     pd.DataFrame(lamp_rows).to_csv(gt_dir / "lamps.csv", index=False, lineterminator="\n")
-    cols = ["frame_id", "lamp_id", "visible_fraction", "distance_m", "elevation_deg", "emitter_px"]
+    cols = ["frame_id", "lamp_id", "visible_fraction", "gain", "distance_m", "elevation_deg", "emitter_px"]
     pd.DataFrame(vis_rows, columns=cols).to_csv(gt_dir / "visibility.csv", index=False, lineterminator="\n")
     info = {
         "scene": scene, "seed": int(seed), "frames": n, "fps": FPS, "image_size": [width, height],
