@@ -190,7 +190,10 @@ stages:
       exclude_suspension: true  # template points beyond the body height (wires, canopy) are not used
       exclude_behind_emitter: true  # template points seen through the lit emitter polygon are not used
       reselect_every: 10        # iterations between template-view re-selections
-      max_points: 300           # template points per optimisation round (evenly strided)
+      stop_motion_px: 0.02      # px: a round (reselect_every evaluations) moving no template point further ends the fit as converged (lampflow.d2co.refine_pose); 0 = scipy's tolerances only (they fired in 5 % of rounds). Lab s303 / demo, same cached inputs: ids and pose medians kept, iterations per model median 100 -> 30, refinement CPU 0.82 -> 0.75x of HEAD (/tmp/s5c/timing2.py); 0.05: lab pose median 7.17 -> 7.29 cm
+      early_reject_ratio: 4.0   # after early_reject_rounds rounds a model whose cost per point is over this x the blob's lowest is not refined further, scored or identified (fit: "rejected"); 0 = off. Measured after 1 round: identified / true model up to 3.74 / 3.06x (lab s303), 2.29 / 2.40x (demo); 4.0 drops 25 % of the models, same ids, 0.75 -> 0.65x CPU
+      early_reject_rounds: 1
+      max_points: 300           # template points per optimisation round (evenly strided). 200 (with stop_motion_px 0.02, early_reject_ratio 4): lab s303 ids 260/268 -> 262/270, demo in range 263/264 both, all elevations 273 -> 271/277, ~0.9x CPU, but the rendered model_4 test case (tests/test_refinement.py) is then identified as model_1: kept
       min_depth_m: 0.1          # cheirality bound on t_z
       tensor: dt3_smooth        # ROI array the residual reads (dt3_smooth | dt3)
       optimizer: lm             # compiled trust-region LM (lampflow.d2co._lm_round) | scipy (least_squares trf, the reference: same minima, tests/test_d2co.py)

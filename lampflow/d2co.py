@@ -201,10 +201,11 @@ _LOSSES = {"linear": 0, "huber": 1, "soft_l1": 2, "cauchy": 3, "arctan": 4}
 
 def camera_vector(camera: Camera) -> np.ndarray:
     """``cam`` vector of the kernels (see above) of an OpenCV camera."""
-    d = np.zeros(12)
+    cam = np.zeros(16)
     dist = np.asarray(camera.dist, float).ravel()[:12]
-    d[:len(dist)] = dist
-    return np.r_[camera.fx, camera.fy, camera.cx, camera.cy, d].astype(np.float64)
+    cam[:4] = camera.fx, camera.fy, camera.cx, camera.cy
+    cam[4:4 + len(dist)] = dist  # (np.r_ here cost more than a compiled projection)
+    return cam
 
 
 def numba_supported(camera: Camera) -> bool:
@@ -419,13 +420,13 @@ def _normal_equations(r, J, w, wc, A, g):
 
 
 @numba.njit(cache=True, nogil=True)
-def _trust_region_step(A, g, Delta, step):
+def _trust_region_step_eig(lam, V, a, Delta, step):
     """Minimiser of gᵀs + ½sᵀAs subject to |s| ≤ Delta (A symmetric PSD, 6×6): the
     Gauss–Newton step if it fits, else (A + μI)s = −g with μ > 0 found by bisection on the
-    monotone |s(μ)| = Delta (eigen-decomposition of A, so every trial μ is O(36)).
+    monotone |s(μ)| = Delta — given A's eigen-decomposition ``lam, V = eigh(A)`` and
+    ``a = Vᵀg`` (so every trial μ is O(36); the optimizer's rejected trial steps only
+    shrink Delta and reuse the decomposition).
     Returns (predicted reduction −(gᵀs + ½sᵀAs), whether the step is on the boundary)."""
-    lam, V = np.linalg.eigh(A)
-    a = V.T @ g
     lmax = max(lam[5], 0.0)
     tiny = 1e-12 * lmax + 1e-300
     inside = True
@@ -504,7 +505,7 @@ def _tilt_terms(G, R, A, g, weight):
 
 @numba.njit(cache=True, nogil=True)
 def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, min_depth,
-              max_nfev, ftol, xtol, gtol, curvature, x_scale, G):
+              max_nfev, ftol, xtol, gtol, curvature, x_scale, G, r_init, J_init):
     """Levenberg–Marquardt in trust-region form — scipy's ``least_squares`` ``trf`` step
     for step (its reference, tests/test_d2co.py) — on one point set, from (R, t).
 
@@ -525,8 +526,14 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
     robustified: a Gaussian on the lamp's world tilt) to the cost, gradient and model;
     G of shape (0, 3): none.
 
-    Returns (R, t, status, nfev, njev, cost): status 0 = budget spent, 1 gtol, 2 ftol,
-    3 xtol, 4 ftol and xtol (scipy's codes); cost = ½δ²Σρ (+ the prior).
+    ``r_init``, ``J_init``: the residuals and Jacobian at (R, t) of these very points when
+    the caller has them (the previous round ended there with the same points; shape (0,)
+    / (0, 6): none): the start evaluation is then not recomputed — it still counts against
+    ``max_nfev``, so the steps are exactly those without it.
+
+    Returns (R, t, status, nfev, njev, cost, r, J): status 0 = budget spent, 1 gtol, 2 ftol,
+    3 xtol, 4 ftol and xtol (scipy's codes); cost = ½δ²Σρ (+ the prior); r, J at the
+    returned pose.
     """
     n = P.shape[0]
     r = np.empty(n)
@@ -546,7 +553,12 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
     if t[2] - min_depth <= eps_b:
         t = t.copy()
         t[2] = min_depth + eps_b
-    _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, True)
+        _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, True)
+    elif r_init.shape[0] == n and J_init.shape[0] == n:
+        r[:] = r_init
+        J[:, :] = J_init
+    else:
+        _residuals(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, r, J, True)
     nfev = 1
     njev = 1
     cost, w, wc = _robust(r, loss, delta, curvature)
@@ -580,8 +592,10 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
             A_h[5, 5] += g[5] * x_scale
         theta = max(0.995, 1.0 - gmax)
         actual = -1.0
+        lam, V = np.linalg.eigh(A_h)  # once per linearisation, not per trial radius
+        a_h = V.T @ g_h
         while actual <= 0 and nfev < max_nfev:
-            pred, on_boundary = _trust_region_step(A_h, g_h, Delta, p_h)
+            pred, on_boundary = _trust_region_step_eig(lam, V, a_h, Delta, p_h)
             for a in range(6):
                 step[a] = d[a] * p_h[a]
             if step[5] < 0 and t[2] + step[5] <= min_depth:
@@ -635,7 +649,22 @@ def _lm_round(F, x0, y0, angle_offset, outside, R, t, P, Pd, cam, loss, delta, m
             _tilt_terms(G, R, A, g, 0.5)
         if status != 0 or nfev >= max_nfev:
             break
-    return R, t, status, nfev, njev, cost
+    return R, t, status, nfev, njev, cost, r, J
+
+
+@numba.njit(cache=True, nogil=True)
+def _max_motion_px(R0, t0, R1, t1, P, cam):
+    """Largest image displacement (px, with the distortion model) of the points ``P``
+    (frame O) between poses (R0, t0) and (R1, t1): the stopping test's measure of how far
+    a round moved the pose, in the units the residuals live in."""
+    m = 0.0
+    for i in range(P.shape[0]):
+        X0, X1, X2 = _rotate_row(R0, P, i)
+        Y0, Y1, Y2 = _rotate_row(R1, P, i)
+        u0, v0 = _project(X0 + t0[0], X1 + t0[1], X2 + t0[2], cam)[:2]
+        u1, v1 = _project(Y0 + t1[0], Y1 + t1[1], Y2 + t1[2], cam)[:2]
+        m = max(m, math.sqrt((u1 - u0) ** 2 + (v1 - v0) ** 2))
+    return m
 
 
 def _project_compiled(camera: Camera, R: np.ndarray, t: np.ndarray, P: np.ndarray,
@@ -686,7 +715,8 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
                 huber_delta: float = 1.0, loss: str = "huber", reselect_every: int = 10,
                 max_points: int = 300, min_depth_m: float = 0.1,
                 direction_step_m: float = 0.01, optimizer: str = "lm",
-                R_W_C: np.ndarray | None = None, tilt_sigma_deg: float = 0.0) -> RefineResult:
+                R_W_C: np.ndarray | None = None, tilt_sigma_deg: float = 0.0,
+                stop_motion_px: float = 0.0, max_rounds: int = 0) -> RefineResult:
     """D²CO refinement of ``T_C_O`` on a DT3 tensor (paper §3.4).
 
     Minimises Σ ρ(DT3(u_i, v_i, θ_i)) (ρ Huber by default) over the 6-DoF pose subject to
@@ -718,6 +748,21 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     as a Gaussian term (:func:`_tilt_terms`); scipy's ``least_squares`` applies its robust
     loss to it as to the others. No ``R_W_C`` (a frame without a pose) or σ ≤ 0: no prior.
 
+    Stopping on motion (``stop_motion_px`` > 0, compiled optimizer): the fit also stops,
+    as converged, after a round that moved no point of the round by more than
+    ``stop_motion_px`` in the image (:func:`_max_motion_px`) and left the template view
+    unchanged. scipy's tolerances (ftol 1e-6 relative on a piecewise-bilinear cost, xtol
+    1e-7 relative to |t| ≈ 4 m, i.e. 10⁻⁴ px) seldom fire on the DT3 cost within a
+    round of ``reselect_every`` evaluations: on the lab survey 95 % of rounds ended on the
+    budget, a third of them having moved the pose by < 0.05 px; and a round whose trial
+    steps were all rejected (the trust region shrinking onto a kink of the bilinear DT3) is
+    charged the whole budget, which is what put 92 of the 94 fits that reported 100
+    iterations there (the pose had stopped). With the stop such a round reports the
+    iterations it spent and converged. Measured (same cached inputs, ``/tmp/s5c/rerun.py``): 0.02 px keeps the
+    identifications and pose medians of both surveys; each round restarting with trf's
+    |x|-sized trust radius matters — carrying the last round's radius over (with a 0.05 px
+    stop) lost 6 (lab) and 15 (demo, ≤ 10 m, ≥ 10°) correct identifications.
+
     Parameters
     ----------
     tensor : DT3 of the ROI (px).
@@ -733,6 +778,11 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     direction_step_m : see :func:`project_edges`.
     optimizer : ``lm`` | ``scipy`` (see above).
     R_W_C, tilt_sigma_deg : the level-mounting prior (see above).
+    stop_motion_px : see "Stopping on motion" (0: scipy's rules only).
+    max_rounds : > 0: stop after this many re-selection rounds (not converged unless a
+        round stopped on a tolerance). Refining on from the result continues exactly as
+        one call would have (every round starts afresh from its pose): the early phase of
+        the stage's early rejection (``stages/refinement.py``).
     """
     if optimizer not in ("lm", "scipy"):
         raise ValueError(f"optimizer must be lm | scipy, not {optimizer!r}")
@@ -750,7 +800,11 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     view_id, n_pts, cost = -1, 0, float("nan")
     presampled = bool(getattr(point_source, "accepts_max_points", False))
     view_of = getattr(point_source, "view_of", None) or (lambda T_: point_source(T_)[0])
-    while total < max_iterations:
+    rounds = 0
+    no_r, no_J = np.zeros(0), np.zeros((0, 6))
+    last = None  # (P, D, r, J) at the end of the previous round
+    while total < max_iterations and not (0 < max_rounds <= rounds):
+        rounds += 1
         view_id, P, D = point_source(T, max_points=max_points) if presampled else point_source(T)
         idx = subsample(len(P), max_points)
         P, D = np.asarray(P, float)[idx], np.asarray(D, float)[idx]
@@ -760,11 +814,20 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
         budget = int(min(reselect_every, max_iterations - total))
         if compiled:
             Pd = np.ascontiguousarray(P + direction_step_m * D)
-            R, t, status, _, njev, c = _lm_round(
+            P = np.ascontiguousarray(P)
+            R0, t0 = np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy()
+            # the same points as the previous round (same view, same visible subset): its
+            # final residuals and Jacobian are this round's first evaluation
+            same = (last is not None and last[0].shape == P.shape and np.array_equal(last[0], P)
+                    and np.array_equal(last[1], D))
+            R, t, status, _, njev, c, r_end, J_end = _lm_round(
                 tensor.values, float(tensor.x0), float(tensor.y0), tensor.angle_offset,
-                float(tensor.outside_cost), np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy(),
-                np.ascontiguousarray(P), Pd, cam, _LOSSES[loss], float(huber_delta),
-                float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE, G)
+                float(tensor.outside_cost), R0, t0, P, Pd, cam, _LOSSES[loss], float(huber_delta),
+                float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE, G,
+                last[2] if same else no_r, last[3] if same else no_J)
+            last = (P, D, r_end, J_end)
+            if stop_motion_px > 0 and _max_motion_px(R0, t0, R, t, P, cam) < stop_motion_px:
+                status = max(status, 5)  # stopped moving: a tolerance in px
             T = np.eye(4)
             T[:3, :3] = R
             T[:3, 3] = t

@@ -67,6 +67,23 @@ iterations, only the best ``prune_keep`` by the identification score get the res
 or 30 iterations before pruning cost 4–6 correct identifications of 248 for 0.76–0.89×
 the CPU time — off by default).
 
+Cost (issue 10; measured with /tmp/s5c/timing2.py, HEAD code and this code interleaved
+frame by frame on the same cached inputs):
+
+* ``stop_motion_px`` (lampflow.d2co.refine_pose): a round that moves no template point by
+  more than 0.02 px ends the fit as converged. scipy's tolerances fired in 5 % of rounds
+  on the DT3 cost, and a round whose ten trial steps were all rejected (the trust region
+  shrinking onto a kink of the bilinear tensor) was charged the whole budget: that, not
+  work, made the median iteration count 100 (92 of 94 such models, lab seed 303).
+* ``early_reject_ratio`` (:func:`refine_with_early_rejection`): after one round, a model
+  whose cost per point is over 4× the blob's best is neither refined further nor scored
+  nor identified (``fit`` lists it with ``"rejected": true``; ``scores`` leaves it out).
+* Per-frame and per-round bookkeeping without pandas row access
+  (:func:`_blob_groups`), the point source's visibility + subsample in one compiled pass
+  (:func:`_visible_strided`), template views kept across frames (:func:`template_views`),
+  the lamp region's hull from its Akl–Toussaint candidates (:func:`_hull_candidates`).
+  These give the same detections bit for bit.
+
 Output ``detections`` (parquet), one row per blob that had at least one selected model
 (docs/CONTRACTS.md §4):
 
@@ -77,7 +94,8 @@ Output ``detections`` (parquet), one row per blob that had at least one selected
 ``tx..qw``          refined ``T_C_O`` (camera ← lamp), m and scalar-last quaternion
 ``score``           D²CO score φ ∈ [0, 1] of that model's refined pose (the paper's)
 ``iterations``      optimizer iterations spent on that model
-``converged``       the optimizer stopped on a tolerance with a stable template view
+``converged``       the optimizer stopped on a tolerance (or ``stop_motion_px``) with a stable
+                    template view
 ``accepted``        ``score >= score_threshold`` and ``coverage >= coverage_threshold``
 ``reason``          "" when accepted, else ``score_below_threshold`` / ``no_tensor``
 ``scores``          JSON ``{model_id: φ}`` of every model refined for the blob
@@ -107,7 +125,7 @@ from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, Seg
                            edge_coverage, polish_pose, project_edges, refine_pose,
                            region_edge_pixels, score_points, subsample)
 from lampflow.templatedb import camera_dir_O, view_slice
-from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row, poses_from_table
+from lampflow.transforms import POSE_COLUMNS, pose_from_tq, pose_to_row
 
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
                       "converged", "accepted", "reason", "scores", "distance_m",
@@ -116,6 +134,16 @@ DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "
 
 def empty_detections() -> pd.DataFrame:
     """A detections table with no rows and the contract's column types."""
+    global _EMPTY
+    if _EMPTY is None:  # built once: the 16 typed columns cost ~10 ms per frame (pandas)
+        _EMPTY = _empty_detections()
+    return _EMPTY.copy()
+
+
+_EMPTY = None
+
+
+def _empty_detections() -> pd.DataFrame:
     df = pd.DataFrame({c: pd.Series(dtype="float64") for c in DETECTION_COLUMNS})
     for c in ("det_id", "blob_id", "iterations"):
         df[c] = df[c].astype("int64")
@@ -157,6 +185,14 @@ class TemplateViews:
             self._views[v] = (pts[keep], dirs[keep])
         return self._views[v]
 
+    def _above(self, v: int) -> np.ndarray:
+        """Indices of view ``v``'s points on or above the emitter plane (z < 1 mm, frame O):
+        the only ones the emitter can hide."""
+        key = ("above", v)
+        if key not in self._views:
+            self._views[key] = np.flatnonzero(self.view(v)[0][:, 2] < 1e-3)
+        return self._views[key]
+
     def nearest_view(self, T_C_O: np.ndarray) -> int:
         """``nearest_views(…, k=1)`` without the sort: the first view of largest cosine
         (what the stable argsort puts first)."""
@@ -175,6 +211,10 @@ class TemplateViews:
         idx = None
         if self.emitter is not None and len(pts):
             c = -T_C_O[:3, :3].T @ T_C_O[:3, 3]
+            if self._ring is not None and c[2] > 0:
+                # one compiled pass: the points behind_emitter keeps, then their subsample
+                idx = _visible_strided(pts, self._above(v), c, 1e-3, self._ring, int(max_points))
+                return v, pts[idx], dirs[idx]
             if self._ring is not None:  # the compiled path of behind_emitter, as kept indices
                 idx = _visible_ring(pts, c, 1e-3, self._ring) if c[2] > 0 else None
             else:
@@ -186,6 +226,26 @@ class TemplateViews:
         if idx is None:
             return v, pts, dirs
         return v, pts[idx], dirs[idx]
+
+
+_VIEWS: dict = {}  # id(templates) -> (weakref to it, {(model, z_min, emitter): TemplateViews})
+
+
+def template_views(templates: ArrayTree, model_id: str, z_min_O: float, emitter_xy) -> TemplateViews:
+    """The :class:`TemplateViews` of a model, kept per process for as long as the template
+    DB object lives (the engine memoises global inputs per process): each view's
+    suspension-filtered points are then built once, not again in every frame."""
+    import weakref
+    ent = _VIEWS.get(id(templates))
+    if ent is None or ent[0]() is not templates:
+        for k in [k for k, (ref, _) in _VIEWS.items() if ref() is None]:
+            del _VIEWS[k]
+        ent = _VIEWS[id(templates)] = (weakref.ref(templates), {})
+    key = (model_id, float(z_min_O), None if emitter_xy is None else np.asarray(emitter_xy, float).tobytes())
+    tv = ent[1].get(key)
+    if tv is None:
+        tv = ent[1][key] = TemplateViews(templates, model_id, z_min_O, emitter_xy)
+    return tv
 
 
 def behind_emitter(points_O: np.ndarray, T_C_O: np.ndarray, emitter, eps_m: float = 1e-3,
@@ -242,6 +302,61 @@ def _visible_ring(P, c, eps, ring):
 
 
 @numba.njit(cache=True, nogil=True)
+def _visible_strided(P, above, c, eps, ring, max_points):
+    # TemplateViews.__call__'s indices in one pass: the points _behind_ring keeps (testing
+    # only ``above``, the points with z < eps, and only those whose ray crosses z = 0
+    # inside the ring's bounding box: outside it the even–odd test cannot count an odd
+    # number of crossings), then with max_points > 0 lampflow.d2co.subsample of them
+    # (np.linspace(0, n − 1, max_points).round(): i·step, last = n − 1, half to even).
+    # Hand-written: the numpy version (mask, flatnonzero, linspace, two gathers) cost a
+    # fifth of each optimizer round.
+    N = P.shape[0]
+    hidden = np.zeros(N, np.bool_)
+    m = ring.shape[0] - 1
+    xmin, xmax = ring[0, 0], ring[0, 0]
+    ymin, ymax = ring[0, 1], ring[0, 1]
+    for i in range(1, ring.shape[0]):
+        xmin = min(xmin, ring[i, 0])
+        xmax = max(xmax, ring[i, 0])
+        ymin = min(ymin, ring[i, 1])
+        ymax = max(ymax, ring[i, 1])
+    for j in range(above.shape[0]):
+        k = above[j]
+        if not P[k, 2] < eps:
+            continue
+        s = c[2] / (c[2] - P[k, 2])
+        x = c[0] + s * (P[k, 0] - c[0])
+        y = c[1] + s * (P[k, 1] - c[1])
+        if x < xmin or x > xmax or y < ymin or y > ymax:
+            continue
+        inside = False
+        for i in range(m):
+            yi, yj = ring[i, 1], ring[i + 1, 1]
+            if (yi > y) != (yj > y):
+                xi, xj = ring[i, 0], ring[i + 1, 0]
+                if x < xi + (y - yi) * (xj - xi) / (yj - yi):
+                    inside = not inside
+        hidden[k] = inside
+    vis = np.empty(N, np.int64)
+    n = 0
+    for k in range(N):
+        if not hidden[k]:
+            vis[n] = k
+            n += 1
+    if max_points <= 0 or n <= max_points:
+        return vis[:n]
+    out = np.empty(max_points, np.int64)
+    if max_points == 1:
+        out[0] = vis[0]
+        return out
+    step = (n - 1) / (max_points - 1)
+    for i in range(max_points):
+        yv = i * step if i < max_points - 1 else float(n - 1)
+        out[i] = vis[int(np.rint(yv))]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _behind_ring(P, c, eps, ring):
     # behind_emitter for a polygon without holes, in one pass: even–odd crossing test of
     # each ray's z = 0 crossing. Hand-written: shapely's contains_xy (plus numpy masks) on
@@ -286,6 +401,28 @@ def catalogue_ids(catalogue) -> list[str]:
     return list(getattr(catalogue, "models", {}) or {})
 
 
+def _blob_groups(sel: pd.DataFrame) -> list:
+    """``[(blob_id, [(model_id, cost, T_C_O), …]), …]`` by ascending blob id (rows with a
+    model id and a finite cost), each blob's
+    rows in (rank, model_id) order (a stable sort: ties keep table order) — what
+    ``sel.sort_values(["rank", "model_id"], kind="stable").groupby("blob_id")`` iterates,
+    on plain arrays: pandas' per-blob ``groupby``/``itertuples`` (string columns) cost more
+    per frame than a refined model's optimisation."""
+    blob = sel["blob_id"].to_numpy(np.int64)
+    model = [str(m) for m in sel["model_id"].tolist()]
+    rank = sel["rank"].to_numpy()
+    cost = sel["cost"].to_numpy(float)
+    tq = np.stack([sel[c].to_numpy(float) for c in POSE_COLUMNS], axis=1)
+    # only rows with a model and a finite FDCM cost take part
+    order = sorted((i for i in range(len(blob)) if model[i] != "" and np.isfinite(cost[i])),
+                   key=lambda i: (rank[i], model[i]))
+    groups: dict = {}
+    for i in order:
+        groups.setdefault(int(blob[i]), []).append(i)
+    return [(b, [(model[i], float(cost[i]), pose_from_tq(tq[i])) for i in groups[b]])
+            for b in sorted(groups)]
+
+
 def templates_models(templates: ArrayTree) -> set[str]:
     return {k.split("/")[1] for k in templates.keys() if k.startswith("models/") and k.endswith("/points")}
 
@@ -323,11 +460,18 @@ def elevation_deg(T_C_O: np.ndarray) -> float:
 def _roi_of_blob(rois: pd.DataFrame) -> dict:
     """blob id → the first ROI row (in table order) whose ``blob_ids`` hold it."""
     out: dict = {}
-    for r in rois.itertuples(index=False):
+    # plain column lists, not itertuples/to_dict: pandas' row access costs ms per frame
+    cols = [c for c in ("roi_id", "x0", "y0", "x1", "y1", "blob_ids") if c in rois.columns]
+    for r in (_Row(zip(cols, vals)) for vals in zip(*(rois[c].tolist() for c in cols))):
         ids = json.loads(r.blob_ids) if isinstance(r.blob_ids, str) else list(r.blob_ids)
         for i in ids:
             out.setdefault(int(i), r)
     return out
+
+
+class _Row(dict):
+    """A table row as a dict with attribute access (``r.roi_id``)."""
+    __getattr__ = dict.__getitem__
 
 
 def _roi_row(blob_id: int, rois: pd.DataFrame, cache: dict):
@@ -417,6 +561,40 @@ def polish_result(m: str, res, segments: SegmentSet | None, views: dict, camera:
                      cost=res.cost, view_id=res.view_id, n_points=res.n_points)
 
 
+def refine_with_early_rejection(tensor, camera: Camera, starts: list, views: dict, opt: dict,
+                                ratio: float, after: int) -> tuple[dict, dict]:
+    """D²CO of a blob's models with early rejection: every model gets ``after`` iterations
+    (``refine_pose`` with that budget: whole rounds of ``reselect_every``), then a model
+    whose robust cost per point (``RefineResult.cost``, px) exceeds ``ratio`` × the lowest
+    one's is dropped, and the others continue from where they stopped with the rest of the
+    budget (a round boundary: the trust radius restarts every round anyway, so a kept
+    model's fit is the one it would have had, tests/test_refinement.py). ``after``: rounds.
+    Measured after one round (/tmp/s5c/early.py, early_an.py), the ratio of the model
+    identified without rejection reached 3.74× (lab seed 303, 277 blobs) and 2.29× (demo,
+    289 blobs), the true model's 3.06× (lab; a blob identified wrongly anyway) and 2.40×:
+    4.0 keeps them all and drops 25 % of the models. Returns ``({model: RefineResult} of the
+    kept, {model: RefineResult} of the rejected, at their early pose)``; a model without
+    points (cost NaN) is kept."""
+    early = {m: refine_pose(tensor, camera, T0, views[m], **dict(opt, max_rounds=after))
+             for m, T0 in starts}
+    costs = [r.cost for r in early.values() if np.isfinite(r.cost)]
+    if not costs:
+        return early, {}
+    limit = ratio * min(costs) + 1e-9
+    kept, rejected = {}, {}
+    for m, r0 in early.items():
+        if r0.cost > limit:
+            rejected[m] = r0
+        elif r0.converged or r0.iterations >= opt["max_iterations"]:
+            kept[m] = r0
+        else:
+            r1 = refine_pose(tensor, camera, r0.T_C_O, views[m],
+                             **dict(opt, max_iterations=opt["max_iterations"] - r0.iterations))
+            r1.iterations += r0.iterations
+            kept[m] = r1
+    return kept, rejected
+
+
 def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient, score_opt: dict) -> dict:
     """φ of a refined pose, with the projected points kept for the coverage."""
     _, pts, dirs = views[m](res.T_C_O)
@@ -425,11 +603,29 @@ def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient,
     return {"phi": s, "res": res, "uv": uv, "th": th}
 
 
+def _hull_candidates(p: np.ndarray) -> np.ndarray:
+    """``p`` without the points strictly inside the quadrilateral of its extreme points
+    (leftmost, topmost, rightmost, bottommost; Akl–Toussaint): they cannot be hull
+    vertices, so ``cv2.convexHull`` gives the same polygon from far fewer of the blob's
+    ~3·10⁴ projected points (the sort was 5 % of the stage). Degenerate quadrilaterals
+    (repeated extremes) filter nothing."""
+    if len(p) < 8:
+        return p
+    q = p[[np.argmin(p[:, 0]), np.argmin(p[:, 1]), np.argmax(p[:, 0]), np.argmax(p[:, 1])]].astype(np.float64)
+    x, y = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
+    cross = [(q[(i + 1) % 4, 0] - q[i, 0]) * (y - q[i, 1]) - (q[(i + 1) % 4, 1] - q[i, 1]) * (x - q[i, 0])
+             for i in range(4)]
+    inside = ((cross[0] > 0) & (cross[1] > 0) & (cross[2] > 0) & (cross[3] > 0)) | \
+             ((cross[0] < 0) & (cross[1] < 0) & (cross[2] < 0) & (cross[3] < 0))
+    return np.ascontiguousarray(p[~inside])
+
+
 def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
     """Edge coverage and identification score of every refined model of a blob, against
     the blob's lamp region: the convex hull of every refined model's projection."""
     allp = np.concatenate([v["uv"] for v in results.values() if len(v["uv"])] or [np.zeros((0, 2))])
-    region = cv2.convexHull(allp.astype(np.float32)).reshape(-1, 2).astype(float) if len(allp) >= 3 else None
+    region = cv2.convexHull(_hull_candidates(allp.astype(np.float32))).reshape(-1, 2).astype(float) \
+        if len(allp) >= 3 else None
     pixels = region_edge_pixels(edges, region) if region is not None else None  # once per blob
     for v in results.values():
         cov = (edge_coverage(edges, v["uv"], v["th"], region, float(params.get("coverage_radius_px", 2.0)),
@@ -439,6 +635,7 @@ def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
         v["id"] = identification_score(v["phi"], cov, str(params.get("identify_by", "phi_f")))
 
 
+STOP_MOTION_PX = 0.02  # shipped default of stop_motion_px (pipeline.yaml)
 TILT_SIGMA_DEG = 0.5  # shipped default of tilt_sigma_deg / polish_tilt_sigma_deg (pipeline.yaml)
 
 
@@ -449,10 +646,13 @@ def frame_rotation_in_world(frame_poses, extrinsic=None) -> np.ndarray | None:
     if frame_poses is None:
         return None
     if isinstance(frame_poses, pd.DataFrame):
-        rows = frame_poses.dropna(subset=list(POSE_COLUMNS)) if set(POSE_COLUMNS) <= set(frame_poses.columns) else frame_poses.iloc[0:0]
-        if not len(rows):
+        if not set(POSE_COLUMNS) <= set(frame_poses.columns):
             return None
-        T_W_D = poses_from_table(rows.iloc[:1])[0]
+        tq = np.stack([frame_poses[c].to_numpy(float) for c in POSE_COLUMNS], axis=1)  # (dropna: ms per frame)
+        ok = np.flatnonzero(np.isfinite(tq).all(axis=1))
+        if not len(ok):
+            return None
+        T_W_D = pose_from_tq(tq[ok[0]])
     else:
         T_W_D = np.asarray(frame_poses, float).reshape(4, 4)
     T_D_C = np.eye(4) if extrinsic is None else np.asarray(extrinsic, float).reshape(4, 4)
@@ -585,9 +785,8 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
     """
     if selection is None or len(selection) == 0:
         return {"detections": empty_detections()}
-    sel = selection[selection["model_id"].astype(str) != ""].copy()
-    sel = sel[np.isfinite(sel["cost"].to_numpy(float))]
-    if len(sel) == 0:
+    blobs = _blob_groups(selection)  # rows with a model and a finite FDCM cost
+    if not blobs:
         return {"detections": empty_detections()}
     gradient = ImageGradient.from_image(frame)
     edges = EdgeMap.from_image(frame, gradient, float(params.get("edge_low", 0.02)),
@@ -602,37 +801,37 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                min_depth_m=float(params["min_depth_m"]),
                optimizer=str(params.get("optimizer", "lm")),
                R_W_C=frame_rotation_in_world(frame_poses, extrinsic),
-               tilt_sigma_deg=float(params.get("tilt_sigma_deg", TILT_SIGMA_DEG)))
+               tilt_sigma_deg=float(params.get("tilt_sigma_deg", TILT_SIGMA_DEG)),
+               stop_motion_px=float(params.get("stop_motion_px", STOP_MOTION_PX)))
     params = {**params, "_R_W_C": opt["R_W_C"]}  # for polish_result
     score_opt = dict(grad_threshold=float(params["grad_threshold"]),
                      offimage_score=float(params["offimage_score"]))
     rows = []
     roi_tensors: dict = {}
-    # one stable sort for all blobs: groupby keeps that order within each blob
-    sel = sel.sort_values(["rank", "model_id"], kind="stable")
-    for blob_id, group in sel.groupby("blob_id", sort=True):
-        chosen = group.iloc[0]
-        margin = float(params["runner_up_margin"])
-        todo = group[group["cost"].to_numpy(float) <= float(chosen["cost"]) + margin]
+    margin = float(params["runner_up_margin"])
+    for blob_id, group in blobs:
+        chosen = group[0]  # (model_id, cost, T_C_O) of rank 0
+        chosen_model, T_chosen = chosen[0], chosen[2]
+        todo = [g for g in group if g[1] <= chosen[1] + margin]
         tensor = _roi_tensor(int(blob_id), rois, tensors, str(params["tensor"]), roi_tensors)
-        base = {"blob_id": int(blob_id), "fdcm_model_id": str(chosen["model_id"])}
+        base = {"blob_id": int(blob_id), "fdcm_model_id": chosen_model}
         if tensor is None:
-            T = pose_from_row(chosen)
-            rows.append({**base, "model_id": str(chosen["model_id"]), **pose_to_row(T),
+            T = T_chosen.copy()
+            rows.append({**base, "model_id": chosen_model, **pose_to_row(T),
                          "score": 0.0, "iterations": 0, "converged": False, "accepted": False,
                          "reason": "no_tensor", "scores": json.dumps({}),
                          "distance_m": float(np.linalg.norm(T[:3, 3])),
                          "elevation_deg": elevation_deg(T), "coverage": 0.0, "id_score": 0.0,
                          "fit": json.dumps({})})
             continue
-        starts = [(str(r.model_id), pose_from_row(r._asdict())) for r in todo.itertuples(index=False)]
+        starts = [(m, T.copy()) for m, _, T in todo]
         if params.get("refine_missing_models", True) and catalogue is not None:
             # models FDCM could not evaluate (candidates kept no hypothesis for them): start
             # from the chosen model's coarse pose, depth scaled by the emitter size ratio
             # (the same image polygon is a bigger emitter farther away).
-            T0 = pose_from_row(chosen)
-            a0 = emitter_area(catalogue, str(chosen["model_id"]))
-            have = {m for m, _ in starts} | set(group["model_id"].astype(str))
+            T0 = T_chosen
+            a0 = emitter_area(catalogue, chosen_model)
+            have = {m for m, _ in starts} | {g[0] for g in group}
             for m in catalogue_ids(catalogue):
                 if m not in have and m in in_db:
                     T = T0.copy()
@@ -640,7 +839,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                     starts.append((m, T))
         for m, _ in starts:
             if m not in views:
-                views[m] = TemplateViews(
+                views[m] = template_views(
                     templates, m,
                     body_z_min(catalogue, m) if params.get("exclude_suspension", True) else -np.inf,
                     emitter_polygon_O(catalogue, m) if params.get("exclude_behind_emitter", True) else None)
@@ -650,8 +849,14 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         prune_it = int(params.get("prune_after_iterations", 0))
         keep = int(params.get("prune_keep", 2))
         first = dict(opt, max_iterations=prune_it) if 0 < prune_it < opt["max_iterations"] and len(starts) > keep else opt
-        results = {m: self_eval(m, refine_pose(tensor, camera, T_start, views[m], **first), views, camera,
-                                gradient, score_opt) for m, T_start in starts}
+        rejected: dict = {}
+        if first is opt and float(params.get("early_reject_ratio", 0.0)) > 0 and len(starts) > 1:
+            fits, rejected = refine_with_early_rejection(
+                tensor, camera, starts, views, opt, float(params["early_reject_ratio"]),
+                int(params.get("early_reject_rounds", 1)))
+        else:
+            fits = {m: refine_pose(tensor, camera, T_start, views[m], **first) for m, T_start in starts}
+        results = {m: self_eval(m, r, views, camera, gradient, score_opt) for m, r in fits.items()}
         drift_max = float(params.get("max_depth_change", 0.0))
         if drift_max > 0:
             for m, T_start in starts:
@@ -676,7 +881,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 if pol["phi"] >= v["phi"] - loss_max:
                     results[m] = pol
         score_results(results, edges, params)
-        apply_emitter_term(results, frame, camera, catalogue, pose_from_row(chosen), str(chosen["model_id"]), params)
+        apply_emitter_term(results, frame, camera, catalogue, T_chosen, chosen_model, params)
         if first is not opt:
             for m in sorted(results, key=lambda m: -results[m]["id"])[:keep]:
                 r0 = results[m]["res"]
@@ -685,7 +890,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 r1.iterations += r0.iterations
                 results[m] = self_eval(m, r1, views, camera, gradient, score_opt)
             score_results(results, edges, params)
-            apply_emitter_term(results, frame, camera, catalogue, pose_from_row(chosen), str(chosen["model_id"]), params)
+            apply_emitter_term(results, frame, camera, catalogue, T_chosen, chosen_model, params)
         # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
         best = max(results, key=lambda m: results[m]["id"])
         if polish == "winner":
@@ -713,7 +918,10 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                                             "id": round(v["id"], 4), "it": int(v["res"].iterations),
                                             **({"e": round(float(v["e"]), 4)} if np.isfinite(v.get("e", np.nan)) else {}),
                                             "pose": [round(float(x), 5) for x in pose_to_row(v["res"].T_C_O).values()]}
-                                        for m, v in results.items()})})
+                                        for m, v in results.items()}
+                                     | {m: {"rejected": True, "it": int(r.iterations), "cost": round(float(r.cost), 4),
+                                            "pose": [round(float(x), 5) for x in pose_to_row(r.T_C_O).values()]}
+                                        for m, r in rejected.items()})})
     df = pd.DataFrame(rows)
     df.insert(0, "det_id", np.arange(len(df), dtype=np.int64))
     df = df[DETECTION_COLUMNS]

@@ -228,6 +228,51 @@ def test_refinement_converges_back_from_perturbed_pose(seed):
     assert n_ok >= 3
 
 
+def test_stopping_on_motion_ends_fits_early_at_the_same_pose():
+    """``stop_motion_px``: a round that moves no template point by more than 0.02 px ends the
+    fit as converged. From the perturbed starts of the convergence test it never takes more
+    iterations than scipy's tolerances alone, and ends where they end: measured median
+    0.007 mm / 0.000°, worst 1.4 mm / 0.07° (a flat lamp's depth, which the DT3 barely
+    constrains, creeps on by a fraction of a pixel per round)."""
+    P, D = lamp_edges()
+    its, d_t, d_r = {"cap": [], "stop": []}, [], []
+    for seed in range(3):
+        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+        _, dt = tensor_for(draw_frame(T, seed=seed), T)
+        rng = np.random.default_rng(100 + seed)
+        for _ in range(4):
+            T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
+            a = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=100)
+            b = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=100, stop_motion_px=0.02)
+            assert b.converged and b.iterations <= a.iterations
+            its["cap"].append(a.iterations)
+            its["stop"].append(b.iterations)
+            d_t.append(np.linalg.norm(a.T_C_O[:3, 3] - b.T_C_O[:3, 3]))
+            d_r.append(rotation_angle_deg(a.T_C_O[:3, :3], b.T_C_O[:3, :3]))
+    assert sum(its["stop"]) < 0.95 * sum(its["cap"]), its
+    assert np.median(d_t) < 1e-4 and np.median(d_r) < 0.01, (d_t, d_r)
+    assert max(d_t) < 0.003 and max(d_r) < 0.15, (d_t, d_r)
+
+
+def test_refine_in_rounds_continues_exactly():
+    """``max_rounds`` (the early phase of the stage's early rejection): one round, then
+    refining on from its result, gives the very pose and iteration count of one call."""
+    P, D = lamp_edges()
+    T = true_pose()
+    _, dt = tensor_for(draw_frame(T), T)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.03)
+        full = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=100, stop_motion_px=0.02)
+        one = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=100, stop_motion_px=0.02,
+                          max_rounds=1)
+        assert one.iterations <= 10 < full.iterations
+        rest = refine_pose(dt, CAM, one.T_C_O, lambda _T: (0, P, D), stop_motion_px=0.02,
+                           max_iterations=100 - one.iterations)
+        np.testing.assert_array_equal(rest.T_C_O, full.T_C_O)
+        assert rest.iterations + one.iterations == full.iterations
+
+
 def test_score_true_pose_beats_wrong_model_and_wrong_pose():
     T = true_pose()
     img = draw_frame(T)

@@ -155,12 +155,14 @@ def test_refinement_converges_back_and_identifies(catalogue, db, model_id, yaw, 
     assert list(det.columns) == DETECTION_COLUMNS
     assert len(det) == 1
     d = det.iloc[0]
-    scores = json.loads(d["scores"])
-    assert set(scores) == set(MODELS)  # both within the runner-up margin → both refined
+    scores, fit = json.loads(d["scores"]), json.loads(d["fit"])
+    assert set(fit) == set(MODELS)  # both within the runner-up margin → both refined ...
+    rejected = {m for m, v in fit.items() if v.get("rejected")}  # ... or rejected after one round
+    assert model_id not in rejected and set(scores) == set(MODELS) - rejected
     assert d["model_id"] == model_id
     assert d["accepted"] == (d["score"] >= PARAMS["score_threshold"])
     assert d["reason"] == ("" if d["accepted"] else "score_below_threshold")
-    assert scores[model_id] > max(v for m, v in scores.items() if m != model_id)
+    assert all(scores[model_id] > v for m, v in scores.items() if m != model_id)
     T_ref = np.eye(4)
     T_ref[:3, :3] = Rotation.from_quat(d[["qx", "qy", "qz", "qw"]].to_numpy(float)).as_matrix()
     T_ref[:3, 3] = d[["tx", "ty", "tz"]].to_numpy(float)
@@ -282,7 +284,92 @@ def test_point_source_fast_paths_give_the_same_points(catalogue, db):
             assert v == v2 and len(P_sub) == 300
             np.testing.assert_array_equal(P_sub, P_all[idx])
             np.testing.assert_array_equal(D_sub, D_all[idx])
+            # the compiled one-pass path (visibility + subsample) against shapely's answer
+            keep = np.flatnonzero(~ref)
+            np.testing.assert_array_equal(P_all, P[keep])
+            np.testing.assert_array_equal(P_sub, P[keep[subsample(len(keep), 300)]])
     assert n_hidden > 1000
+
+
+def test_stopping_on_motion_keeps_the_pose_on_rendered_frames(catalogue, db):
+    """The shipped ``stop_motion_px`` against scipy's tolerances alone, with the stage's
+    point source (view re-selection every round) on the rendered frames, every model from
+    perturbed starts: every fit ends converged, never later, at the same pose — measured
+    worst 0.10 mm / 0.019°, most bit-identical; where the tolerances never fired the
+    baseline was charged the whole budget (100) and the stop reports what it spent."""
+    from lampflow.d2co import DistanceTensor, refine_pose
+    assert PARAMS["stop_motion_px"] > 0
+    its, d_t, d_r = {"cap": [], "stop": []}, [], []
+    for model_id, yaw, tilt, t, seed in CASES:
+        T = lamp_pose(yaw, tilt, t)
+        rng = np.random.default_rng(seed)
+        _, tensors, rois, _ = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+        dt = DistanceTensor(tensors["roi_0/dt3_smooth"], x0=float(rois.x0[0]), y0=float(rois.y0[0]))
+        for m in MODELS:
+            src = TemplateViews(db, m, body_z_min(catalogue, m), catalogue.models[m].emitter_corners)
+            for _ in range(3):
+                T0 = perturb(T, rng)
+                kw = dict(max_iterations=PARAMS["max_iterations"], reselect_every=PARAMS["reselect_every"],
+                          max_points=PARAMS["max_points"])
+                a = refine_pose(dt, CAM, T0, src, **kw)
+                b = refine_pose(dt, CAM, T0, src, stop_motion_px=PARAMS["stop_motion_px"], **kw)
+                assert b.converged and b.iterations <= a.iterations
+                its["cap"].append(a.iterations)
+                its["stop"].append(b.iterations)
+                d_t.append(np.linalg.norm(a.T_C_O[:3, 3] - b.T_C_O[:3, 3]))
+                d_r.append(rotation_angle_deg(a.T_C_O[:3, :3], b.T_C_O[:3, :3]))
+    assert sum(its["stop"]) < sum(its["cap"]), its
+    assert max(d_t) < 3e-4 and max(d_r) < 0.05, (d_t, d_r)
+    assert np.median(d_t) < 1e-5, d_t
+
+
+def test_early_rejection_drops_only_models_that_would_lose(catalogue, db):
+    """``early_reject_ratio``: a model whose cost per point after the first round is over
+    that ratio × the blob's best is not refined further. On the rendered frames (both
+    cases, FDCM's order right and reversed, and the true model missing from the selection)
+    no rejected model is the one identified without rejection, and the identified model
+    and its pose are the same with and without it."""
+    assert PARAMS["early_reject_ratio"] > 0
+    n_rejected = 0
+    for model_id, yaw, tilt, t, seed in CASES:
+        T = lamp_pose(yaw, tilt, t)
+        for variant, s in (("right", 0), ("reversed", 0), ("missing", 0), ("right", 20), ("reversed", 20)):
+            rng = np.random.default_rng(seed + s)
+            img, tensors, rois, sel = frame_inputs(catalogue.models[model_id], T, db, rng, seed)
+            if variant == "reversed":
+                sel["rank"] = sel["rank"].max() - sel["rank"]
+            elif variant == "missing":
+                sel = sel[sel["model_id"] != model_id].assign(rank=0, chosen=True)
+            run = lambda ratio: refine_detections(img, CAM, sel, tensors, rois, db, catalogue,
+                                                  params=dict(PARAMS, early_reject_ratio=ratio))["detections"].iloc[0]
+            full, early = run(0.0), run(PARAMS["early_reject_ratio"])
+            rejected = {m for m, v in json.loads(early["fit"]).items() if v.get("rejected")}
+            n_rejected += len(rejected)
+            assert full["model_id"] not in rejected
+            assert early["model_id"] == full["model_id"] == model_id
+            np.testing.assert_allclose(pose_from_row(early), pose_from_row(full), atol=1e-9)
+    assert n_rejected >= 1  # the test exercises the rejection
+
+
+def test_blob_groups_follow_the_pandas_order():
+    """``_blob_groups`` (plain arrays) iterates exactly what the stable (rank, model_id) sort
+    and groupby over ``blob_id`` did."""
+    from lampflow.stages.refinement import _blob_groups
+    rng = np.random.default_rng(2)
+    n = 40
+    sel = pd.DataFrame({"blob_id": rng.integers(0, 6, n), "model_id": rng.choice(["model_1", "model_2", "model_4"], n),
+                        "rank": rng.integers(0, 3, n), "cost": rng.random(n),
+                        **{c: rng.normal(size=n) for c in ("tx", "ty", "tz")},
+                        **dict(zip(("qx", "qy", "qz", "qw"), Rotation.random(n, random_state=3).as_quat().T))})
+    ref = sel.sort_values(["rank", "model_id"], kind="stable")
+    got = _blob_groups(sel)
+    assert [b for b, _ in got] == sorted(sel.blob_id.unique())
+    for (b, group), (b2, g2) in zip(got, ref.groupby("blob_id", sort=True)):
+        assert b == b2
+        assert [m for m, _, _ in group] == list(g2.model_id)
+        assert [c for _, c, _ in group] == list(g2.cost)
+        for (_, _, T), r in zip(group, g2.itertuples(index=False)):
+            np.testing.assert_array_equal(T, pose_from_row(r._asdict()))
 
 
 def test_polish_sharpens_the_pose_and_never_lowers_the_score(catalogue, db):
