@@ -22,7 +22,9 @@ Figures (issue 5 acceptance):
 * corner error: median over unoccluded (visible_fraction ≥ 0.99) matched lamps of
   the mean corner distance (px) of the fitted polygon to the true emitter, for all
   of them (``corner_err_med_px``) and for those the stage must find (≤ 10 m, ≥ 10°:
-  ``corner_err_med_elig_px``). The ground truth is the *nominal* emitter; the synth
+  ``corner_err_med_elig_px``), and for the eligible lamps wholly inside the image
+  (``corner_err_med_inimage_elig_px``: the synth's visible fraction counts a lamp's own
+  bezel, which hides >= 1 % at almost every oblique view). The ground truth is the *nominal* emitter; the synth
   renders every lamp with its dimensions off by ~1 % (synth.yaml ``scale``);
 * ms per frame (stage only, decoding excluded) and kept hypotheses per frame —
   what reaches the tensor stage.
@@ -217,6 +219,9 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
     distractors = blobs[~blobs["any_overlap"].astype(bool)]
     unocc = lamps[(lamps["visible_fraction"] >= 0.99) & (lamps["blob_id"] >= 0)]
     unocc_elig = unocc[eligible_lamps(unocc)]
+    # the synth's visible_fraction counts the lamp's own bezel, which hides >= 1 % of the lit
+    # emitter at almost every oblique view: also the eligible lamps wholly inside the image
+    inimage_elig = elig[(elig["in_image"] >= 0.999) & (elig["blob_id"] >= 0)]
     return {
         "survey": d.name, "frames": len(times),
         "eligible": len(elig), "recall_any": float(elig["kept"].mean()) if len(elig) else float("nan"),
@@ -227,12 +232,16 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
         "n_unoccluded": len(unocc),
         "corner_err_med_elig_px": float(unocc_elig["corner_error_px"].median()) if len(unocc_elig) else float("nan"),
         "n_unocc_elig": len(unocc_elig),
+        "corner_err_med_inimage_elig_px": (float(inimage_elig["corner_error_px"].median()) if len(inimage_elig)
+                                           else float("nan")),
+        "n_inimage_elig": len(inimage_elig),
         "ms_per_frame": 1000 * float(np.mean(times)), "ms_p95": 1000 * float(np.percentile(times, 95)),
         "kept_per_frame": float(np.mean(kept_counts)), "kept_max": int(np.max(kept_counts)),
         "_missed": elig[~elig["kept"]][["frame_id", "lamp_id", "state", "gain", "distance_m", "elevation_deg",
                                          "visible_fraction", "in_image", "short_px", "blob_id", "iou", "cause",
                                          "why"]],
-        "_lamps": lamps, "_elig": elig, "_unocc": unocc, "_times": times, "_kept": kept_counts,
+        "_lamps": lamps, "_elig": elig, "_unocc": unocc, "_inimage_elig": inimage_elig, "_times": times,
+        "_kept": kept_counts,
     }
 
 
@@ -264,7 +273,8 @@ def main(argv=None) -> int:
                 d = survey_dir(args.work, scene, seed, args.frames, size)
                 r = evaluate_survey(d, catalogue, params, not args.no_poses)
                 missed = r.pop("_missed")
-                pooled.append({k: r.pop(k) for k in ("_lamps", "_elig", "_unocc", "_times", "_kept")})
+                pooled.append({k: r.pop(k) for k in ("_lamps", "_elig", "_unocc", "_inimage_elig", "_times",
+                                                     "_kept")})
                 if args.show_missed and len(missed):
                     print(f"missed in {d.name}:\n{missed.to_string(index=False)}")
                 rows.append(r)
@@ -283,6 +293,7 @@ def main(argv=None) -> int:
     elig = pd.concat([p["_elig"] for p in pooled], ignore_index=True)
     unocc = pd.concat([p["_unocc"] for p in pooled], ignore_index=True)
     unocc_e = unocc[eligible_lamps(unocc)]
+    inimage_e = pd.concat([p["_inimage_elig"] for p in pooled], ignore_index=True)
     print(f"pooled: recall_any {elig['kept'].mean():.4f} ({int(elig['kept'].sum())}/{len(elig)}), "
           f"recall_model {elig['model_ok'].mean():.4f}; recall_any of eligible lamps with emitter short side "
           f">= 3 px {elig[elig.short_px >= 3]['kept'].mean():.4f} ({int(elig[elig.short_px >= 3]['kept'].sum())}/"
@@ -316,7 +327,8 @@ def main(argv=None) -> int:
     print(f"pooled: eligible lamp-frames with a kept own-model hypothesis within 10 % of the true distance "
           f"{ok.mean():.4f} ({int(ok.sum())}/{len(elig)}); median relative translation error of the best kept "
           f"own-model hypothesis {elig['t_err_rel'].median():.3f}")
-    for name, u in (("unoccluded", unocc), ("unoccluded eligible", unocc_e)):
+    for name, u in (("unoccluded", unocc), ("unoccluded eligible", unocc_e),
+                    ("eligible wholly in the image", inimage_e)):
         by = u.groupby("state")["corner_error_px"].agg(["median", "size"]).round(3).to_dict("index")
         print(f"pooled corner error median, {name}: all {u['corner_error_px'].median():.3f} px (n={len(u)}); "
               f"by lamp state {by}")
