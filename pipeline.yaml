@@ -120,7 +120,10 @@ stages:
       penalty_px_per_bin: 0.5   # px per bin (FDCM d; D2CO lambda=6/rad = 0.314 px/bin at N=60); benchmarks/tensors.py --penalty
       dt_mask: precise          # exact Euclidean DT (FDCM); 5 = OpenCV 5x5 mask (D2CO)
       min_segment_px: 0.0       # px, LSD segments shorter than this are ignored
-      roi_margin_px: 16         # px around the projected templates (>= selection.search_radius_px + DT reach)
+      roi_margin_px: 12         # px around the projected templates (>= selection.search_radius_px + refinement's drift + DT reach: stages/tensors.py).
+                                # 16 -> 12 with the search off, lab s303 / demo re-run on cached candidates (/tmp/s5f/rerun.py): ids <=10 m/>=10 deg 263 -> 264/271,
+                                # 270 -> 270/270; pose <=5 m 3.71 -> 3.70 cm, 2.11 -> 2.13 deg / 3.44 -> 3.46 cm, 0.99 -> 0.97 deg; ROI px 0.92/0.91x,
+                                # tensors CPU 0.96/0.95x; refined templates stay >= 3.6 px inside the ROI. 8: lab 2.17 deg, templates leave the ROI
       view_neighbours: 4        # template views nearest the PnP line of sight that bound the ROI
       merge_rois: auto          # auto: merge overlapping ROIs when the union has no more pixels | never | always
       parallel_rois: 2          # threads over the ROIs of a frame (paper's PAR); at most the task's thread budget (cores // workers); results identical

@@ -10,12 +10,27 @@ ROI of a blob: for every kept hypothesis of the blob (``candidates`` rows with
 template edges (template DB, ``lampflow.templatedb.nearest_views``) of the
 ``view_neighbours`` viewpoints nearest to the hypothesis' line of sight, projected
 with the hypothesis pose; the ROI is the union of their bounding boxes grown by
-``roi_margin_px`` (≥ the selection's translation search radius, plus room for the
-distance transform to see edges just outside the template), its origin moved down to
-a multiple of 5 px (``ROI_ALIGN_PX``: LSD's 0.8 resampling grid), clipped to the frame.
+``roi_margin_px``, its origin moved down to a multiple of 5 px (``ROI_ALIGN_PX``: LSD's
+0.8 resampling grid), clipped to the frame.
 A hypothesis is dropped — and listed in the root attrs ``dropped`` with its reason —
 when its template has no segment in front of the camera (``empty_template``) or its
 projected template box does not meet the frame (``off_image``).
+
+The margin must cover (a) the selection's translation search radius
+(``search_radius_px``; 0 since the PnP prior, so nothing), (b) how far refinement (D²CO)
+moves the template from its start, because a template point outside the ROI gets the
+tensor's maximum as a constant cost with zero slope (``lampflow.d2co.DistanceTensor``:
+it is not pulled back), and (c) the reach of the distance transform: the DT near the ROI
+border is computed from the edges inside the ROI only, so a point with clearance c to the
+border has its exact DT value only up to c px. Rule: margin ≥ search radius + refinement's
+drift (px) + the DT distances refinement relies on (a few px at ``huber_delta`` 1 px).
+Measured with the search off (selection, refinement re-run on cached candidates, lab s303
+/ demo, /tmp/s5f/rerun.py): 12 px keeps every refined template ≥ 3.6 / 7.3 px inside its
+ROI (5th percentile within 10 m: 7.3 / 11.4 px), ids ≤ 10 m / ≥ 10° 263 → 264 of 271 / 270 of 270, pose
+≤ 5 m median 3.71 → 3.70 cm, 2.11 → 2.13° / 3.44 → 3.46 cm, 0.99 → 0.97° vs 16 px, with
+0.92 / 0.91× the ROI pixels and 0.96 / 0.95× the tensors CPU; 8 px lets refined templates
+leave the ROI (lab: 1 past the border, 8 within 2 px) and moves the lab median rotation
+to 2.17°.
 
 Overlapping ROIs of one frame are merged into their bounding box when that box has
 no more pixels than the two ROIs computed separately (``merge_rois: auto``; ``never``
@@ -88,7 +103,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "penalty_px_per_bin": 0.5,
     "dt_mask": "precise",
     "min_segment_px": 0.0,
-    "roi_margin_px": 16,
+    "roi_margin_px": 12,  # px; the rule and its measurement: module docstring
     "view_neighbours": 4,
     "merge_rois": "auto",
     "parallel_rois": 2,
