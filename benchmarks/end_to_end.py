@@ -10,7 +10,9 @@ caches; see main()), then, in one process and one after the other on the same fr
 
 1. a cold run with 1 worker (fresh cache),
 2. a cold run with 2 workers (fresh cache),
-3. a warm rerun of (2) (every entry cached: only planning and the hash checks).
+3. a warm rerun of (2) (every entry cached: only planning and the hash checks), in this
+   process (``warm_over_cold``) and as the whole ``lampflow run`` command in a fresh
+   interpreter (``warm_cli_over_cold``: imports and the volatile report pages included).
 
 Printed: frames per second end to end (cold, 2 workers; the ``templates`` stage,
 global and computed once per catalogue, is inside that time), the share of the
@@ -29,6 +31,7 @@ import json
 import os
 import resource
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -78,6 +81,15 @@ def timed_run(survey_path: Path, cache_dir: Path, scheduler: str, workers: int) 
     return time.perf_counter() - t0, summary
 
 
+def cli_run(survey_path: Path, cache_dir: Path, reports: Path, scheduler: str, workers: int) -> float:
+    """Wall seconds of the ``lampflow run`` command in a fresh interpreter."""
+    cmd = [sys.executable, "-m", "lampflow.cli", "run", str(survey_path), "--cache", str(cache_dir),
+           "--reports", str(reports), "--scheduler", scheduler, "--workers", str(workers)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
 def stage_records(cache_dir: Path) -> dict[str, dict]:
     """Per stage: summed entry seconds and the largest peak RSS, from the metadata records."""
     out: dict[str, dict] = {}
@@ -116,6 +128,9 @@ def main() -> None:
     t1, s1 = cold_run(survey, args.work / "cache_1", args.scheduler, 1)
     t2, s2 = cold_run(survey, args.work / "cache_2", args.scheduler, 2)
     tw, sw = timed_run(survey, args.work / "cache_2", args.scheduler, 2)
+    # the rerun as a user meets it: the whole command (interpreter start, imports, planning, the
+    # volatile report pages that every run rewrites), against the in-process cold run above
+    twc = cli_run(survey, args.work / "cache_2", args.work / "reports_warm", args.scheduler, 2)
     rec = stage_records(args.work / "cache_2")
     total = sum(r["seconds"] for r in rec.values())
     n = args.frames
@@ -123,6 +138,7 @@ def main() -> None:
         "frames": n, "size": list(size), "scheduler": args.scheduler, "load_avg_1min": os.getloadavg()[0],
         "fps": round(n / t2, 3), "fps_1_worker": round(n / t1, 3),
         "speedup_2_over_1": round(t1 / t2, 3), "warm_over_cold": round(tw / t2, 5),
+        "warm_cli_s": round(twc, 2), "warm_cli_over_cold": round(twc / t2, 4),
         "cold_1_worker_s": round(t1, 2), "cold_2_workers_s": round(t2, 2), "warm_s": round(tw, 3),
         # CPU seconds of the run (all processes and threads) and CPU / wall: the cores a run
         # kept busy. On a shared machine the wall-time speed-up is bounded by the CPU the
@@ -147,6 +163,7 @@ def main() -> None:
     print(f"  cold, 2 workers    {t2:9.1f} s   {n / t2:6.2f} frames/s   CPU {s2['cpu_s']:7.1f} s "
           f"({s2['cpu_s'] / t2:.2f} cores busy)   speed-up {t1 / t2:.2f}×")
     print(f"  warm rerun         {tw:9.3f} s   warm/cold {tw / t2:.4f}  ({sw['computed']} entries computed)")
+    print(f"  warm `lampflow run`{twc:9.2f} s   /cold {twc / t2:.4f}  (the whole command)")
     print("  stage           share   ms/frame   peak RSS")
     for k, r in sorted(rec.items(), key=lambda kv: -kv[1]["seconds"]):
         print(f"    {k:12s} {r['seconds'] / total:7.1%} {r['seconds'] / n * 1e3:9.1f} {r['peak_rss_mb']:8.0f} MB")

@@ -62,6 +62,25 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def dir_bytes(root: str | Path) -> int:
+    """Bytes of the regular files under ``root`` (0 if it does not exist). os.scandir, not
+    Path.rglob: a 600-frame lab cache holds 42k files, whose rglob walk was 4.8 s of a 9.8 s
+    warm rerun (the timing report walks it on every run)."""
+    total, stack = 0, [os.fspath(root)]
+    while stack:
+        try:
+            it = os.scandir(stack.pop())
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        with it:
+            for e in it:
+                if e.is_dir(follow_symlinks=False):
+                    stack.append(e.path)
+                elif e.is_file(follow_symlinks=False):
+                    total += e.stat(follow_symlinks=False).st_size
+    return total
+
+
 class Cache:
     """A stage cache rooted at ``root`` (created on first write)."""
 
@@ -181,7 +200,10 @@ class Cache:
                 shutil.rmtree(d, ignore_errors=True)
 
     def commit(self, tmpdir: Path, stage: str, key: str, meta: dict) -> bool:
-        """Write the record last and rename into place. False if another writer committed first."""
+        """Write the record last and rename into place. False if another writer committed first.
+        The record gets ``bytes``, the size of the entry's outputs (reports read it rather than
+        walking every entry's files on each run)."""
+        meta = {**meta, "bytes": dir_bytes(tmpdir)}
         rec = tmpdir / META
         rec.write_text(json.dumps(to_jsonable(meta), indent=1, sort_keys=True))
         final = self.entry_dir(stage, key)
@@ -204,13 +226,16 @@ class Cache:
             os.replace(d, trash)   # atomic disappearance, then delete at leisure
             shutil.rmtree(trash, ignore_errors=True)
 
+    def entry_bytes(self, stage: str, key: str) -> int:
+        """Size of a committed entry's outputs: the record's ``bytes`` (written at commit) unless
+        outputs were dropped since or the record predates it; else a walk of its files."""
+        m = self.meta(stage, key)
+        if "bytes" in m and not self.dropped_outputs(stage, key):
+            return int(m["bytes"])
+        return dir_bytes(self.entry_dir(stage, key))
+
     def size_bytes(self, stage: str | None = None) -> int:
-        total = 0
-        for _, _, d in self.entries(stage):
-            for p in d.rglob("*"):
-                if p.is_file():
-                    total += p.stat().st_size
-        return total
+        return sum(dir_bytes(d) for _, _, d in self.entries(stage))
 
 
 # --- formats ---------------------------------------------------------------------------

@@ -36,8 +36,8 @@ import pandas as pd
 
 from . import __version__
 from .artifacts import ArrayTree
-from .cache import (Cache, canonical_json, dataframe_bytes, digest_json, output_path, read_output, read_zarr,
-                    write_output, write_zarr)
+from .cache import (Cache, canonical_json, dataframe_bytes, dir_bytes, digest_json, output_path, read_output,
+                    read_zarr, write_output, write_zarr)
 from .camera import Camera, read_camera_yaml
 from .errors import InputError, PipelineError
 from .frames import FrameSource, open_frame_source
@@ -1033,10 +1033,7 @@ def status(plan: Plan) -> dict:
     for s in plan.stages:
         ts = plan.stage_tasks(s)
         done = [t for t in ts if cache.has(s, t.key)]
-        size = 0
-        for t in ts:
-            if cache.committed(s, t.key):
-                size += sum(p.stat().st_size for p in cache.entry_dir(s, t.key).rglob("*") if p.is_file())
+        size = sum(cache.entry_bytes(s, t.key) for t in ts if cache.committed(s, t.key))
         # entries of drop_after_use stages whose outputs were (partly) deleted once their
         # readers committed: used, not pending
         dropped = [t for t in ts if s in plan.ctx.drop_after_use and not cache.has(s, t.key)
@@ -1072,9 +1069,8 @@ def run_records(ctx: Context) -> dict[str, Any]:
     for t in (plan.tasks.values() if plan else []):
         if not cache.committed(t.stage, t.key):
             continue
-        d = cache.entry_dir(t.stage, t.key)
         m = cache.meta(t.stage, t.key)
-        size = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
+        size = cache.entry_bytes(t.stage, t.key)
         rows.append({"stage": t.stage, "batch": -1 if t.batch is None else t.batch, "key": t.key,
                      "seconds": m["seconds"], "peak_rss_bytes": m["peak_rss_bytes"],
                      # the entry's own growth: peak minus the RSS its process held at its start
@@ -1083,7 +1079,7 @@ def run_records(ctx: Context) -> dict[str, Any]:
                      "host": m["host"], "started": m["started"]})
         for fid, sec in (m.get("frame_seconds") or {}).items():
             frames.append({"stage": t.stage, "frame_id": int(fid), "seconds": float(sec)})
-    total = sum(p.stat().st_size for p in cache.root.rglob("*") if p.is_file()) if cache.root.exists() else 0
+    total = dir_bytes(cache.root)
     return {"entries": pd.DataFrame(rows, columns=["stage", "batch", "key", "seconds", "peak_rss_bytes", "rss_growth_bytes", "n_frames",
                                                    "bytes", "run_id", "host", "started"]),
             "frames": pd.DataFrame(frames, columns=["stage", "frame_id", "seconds"]), "cache_bytes": total}

@@ -324,6 +324,16 @@ def test_drop_after_use_drops_each_output_once_its_readers_committed(tmp_path):
     assert (s.parent / "reports" / "show.txt").read_text() == "16 frames, 16 sums\n"   # published from the kept table
     st = json.loads(lampflow("status", s, "--json", pipeline=pipeline).stdout)["stages"]["ballast"]
     assert st["done"] == 0 and st["dropped"] == st["expected"] == 2
+    # sizes: the record's `bytes` (the outputs at commit) while nothing is dropped, else the files left
+    from lampflow.cache import dir_bytes
+    for stage, key, d in cache.entries():
+        on_disk = dir_bytes(d) - (d / "meta.json").stat().st_size
+        if stage == "ballast":
+            assert cache.meta(stage, key)["bytes"] > on_disk > 0      # the arrays went
+            assert cache.entry_bytes(stage, key) == dir_bytes(d)
+        else:
+            assert cache.entry_bytes(stage, key) == cache.meta(stage, key)["bytes"] == on_disk
+    assert st["bytes"] == sum(dir_bytes(d) for _, _, d in ents)
     first = run_ids(s.parent / "cache")
     lampflow("run", s, "--scheduler", "sync", pipeline=pipeline)
     assert run_ids(s.parent / "cache") == first                     # nothing recomputed
