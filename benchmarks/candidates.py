@@ -4,7 +4,7 @@ Usage::
 
     PYOPENGL_PLATFORM=egl .venv/bin/python benchmarks/candidates.py \
         [--scenes lab,office] [--seeds 101] [--frames 40] [--sizes 640x480,800x600] \
-        [--work /tmp/lampflow_bench_candidates] [--param name=value ...]
+        [--work /tmp/lampflow_bench_candidates] [--param name=value ...] [--dump lamps.csv]
 
 Renders (or reuses, when present in ``--work``) one survey per scene × seed × size
 with :func:`lampflow.synth.survey.write_survey`, decodes its ``frames.mp4`` as the
@@ -28,6 +28,10 @@ Figures (issue 5 acceptance):
   renders every lamp with its dimensions off by ~1 % (synth.yaml ``scale``);
 * ms per frame (stage only, decoding excluded) and kept hypotheses per frame —
   what reaches the tensor stage.
+
+``--dump CSV`` writes the pooled per-lamp table (every lamp-frame of every survey, with
+``survey, model_id, eligible``, the fitted polygon ``fit_px`` the match used and the
+ground-truth ``emitter_px``) for diagnosis of the corner error.
 """
 from __future__ import annotations
 
@@ -200,6 +204,16 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
                 g = cands[cands["blob_id"] == b]
                 why.append(str(g["reason"].iloc[0]) if b >= 0 and len(g) else "")
         lamps["why"] = why
+        # for --dump: the survey, the lamp's model, the fitted polygon the match used and the
+        # ground-truth emitter polygon (JSON, frame px)
+        fit_of = {}
+        for b, g in cands.groupby("blob_id"):
+            wm = g[g["model_id"] != ""]
+            fit_of[b] = (wm if len(wm) else g)["corners_px"].iloc[0]
+        lamps["survey"] = d.name
+        lamps["model_id"] = [model_of.get(l, "") for l in lamps["lamp_id"]]
+        lamps["fit_px"] = [fit_of.get(b, "") if b >= 0 else "" for b in lamps["blob_id"]]
+        lamps["emitter_px"] = [vis.set_index("lamp_id")["emitter_px"].get(l, "") for l in lamps["lamp_id"]]
         gt_polys = [emitter_polygon(s) for s in vis["emitter_px"]]
         polys = {b: emitter_polygon(g["corners_px"].iloc[0]) for b, g in cands.groupby("blob_id")}
         gt_of = dict(zip(vis["lamp_id"], gt_polys))
@@ -254,6 +268,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lampflow_bench_candidates"))
     ap.add_argument("--param", action="append", default=[], help="override a stage parameter: name=value")
     ap.add_argument("--show-missed", action="store_true")
+    ap.add_argument("--dump", type=Path, default=None,
+                    help="write the pooled per-lamp table (every survey's lamp-frames, with the fitted and "
+                         "ground-truth polygons) to this CSV")
     ap.add_argument("--no-poses", action="store_true",
                     help="do not give the stage the frame poses (camera-frame filters only)")
     args = ap.parse_args(argv)
@@ -298,6 +315,12 @@ def main(argv=None) -> int:
           f"recall_model {elig['model_ok'].mean():.4f}; recall_any of eligible lamps with emitter short side "
           f">= 3 px {elig[elig.short_px >= 3]['kept'].mean():.4f} ({int(elig[elig.short_px >= 3]['kept'].sum())}/"
           f"{int((elig.short_px >= 3).sum())})")
+    if args.dump is not None:
+        allp = pd.concat([p["_lamps"] for p in pooled], ignore_index=True)
+        allp["eligible"] = eligible_lamps(allp).to_numpy()
+        args.dump.parent.mkdir(parents=True, exist_ok=True)
+        allp.to_csv(args.dump, index=False)
+        print(f"dumped {len(allp)} lamp-frames to {args.dump}")
     missed = elig[~elig["kept"]]
     if len(missed):
         print(f"pooled causes of the {len(missed)} missed eligible lamp-frames (miss_cause): "
