@@ -354,6 +354,7 @@ t_upper    int     T_U of this frame (grey level); the binary image is smoothed 
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -580,7 +581,12 @@ def thin_saturated_components(mask: np.ndarray, opened: np.ndarray, peak_mask: n
     return out
 
 
-_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+@functools.lru_cache(maxsize=64)
+def _pixel_grid(ny: int, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (x, y) pixel grid of a crop shape. A few recent shapes only: an unbounded (4096-entry)
+    dict of grids kept ~1 MB per frame over a survey (a worker's RSS 182 -> 1350 MB over 600 lab
+    frames, benchmarks/end_to_end.py metadata records)."""
+    return tuple(np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64)))
 
 
 def _iso_lines(z: np.ndarray, level: float) -> list[np.ndarray]:
@@ -598,11 +604,7 @@ def _iso_lines(z: np.ndarray, level: float) -> list[np.ndarray]:
 
     z = np.asarray(z, np.float64)
     ny, nx = z.shape
-    grid = _GRIDS.get((ny, nx))
-    if grid is None:
-        grid = np.meshgrid(np.arange(nx, dtype=np.float64), np.arange(ny, dtype=np.float64))
-        if len(_GRIDS) < 4096:
-            _GRIDS[(ny, nx)] = grid
+    grid = _pixel_grid(ny, nx)
     y_chunk, x_chunk = calc_chunk_sizes(None, None, None, ny, nx)
     cls = contourpy.SerialContourGenerator
     gen = cls(grid[0], grid[1], z, None, x_chunk_size=x_chunk, y_chunk_size=y_chunk,
