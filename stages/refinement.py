@@ -301,6 +301,19 @@ def _visible_ring(P, c, eps, ring):
     return out[:n]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _in_ring(x, y, ring, m):
+    """Even-odd crossing test of (x, y) against the closed ring's first m edges."""
+    inside = False
+    for i in range(m):
+        yi, yj = ring[i, 1], ring[i + 1, 1]
+        if (yi > y) != (yj > y):
+            xi, xj = ring[i, 0], ring[i + 1, 0]
+            if x < xi + (y - yi) * (xj - xi) / (yj - yi):
+                inside = not inside
+    return inside
+
+
 @numba.njit(cache=True, nogil=True)
 def _visible_strided(P, above, c, eps, ring, max_points):
     # TemplateViews.__call__'s indices in one pass: the points _behind_ring keeps (testing
@@ -329,14 +342,7 @@ def _visible_strided(P, above, c, eps, ring, max_points):
         y = c[1] + s * (P[k, 1] - c[1])
         if x < xmin or x > xmax or y < ymin or y > ymax:
             continue
-        inside = False
-        for i in range(m):
-            yi, yj = ring[i, 1], ring[i + 1, 1]
-            if (yi > y) != (yj > y):
-                xi, xj = ring[i, 0], ring[i + 1, 0]
-                if x < xi + (y - yi) * (xj - xi) / (yj - yi):
-                    inside = not inside
-        hidden[k] = inside
+        hidden[k] = _in_ring(x, y, ring, m)
     vis = np.empty(N, np.int64)
     n = 0
     for k in range(N):
@@ -371,14 +377,7 @@ def _behind_ring(P, c, eps, ring):
         s = c[2] / (c[2] - P[k, 2])
         x = c[0] + s * (P[k, 0] - c[0])
         y = c[1] + s * (P[k, 1] - c[1])
-        inside = False
-        for i in range(m):
-            yi, yj = ring[i, 1], ring[i + 1, 1]
-            if (yi > y) != (yj > y):
-                xi, xj = ring[i, 0], ring[i + 1, 0]
-                if x < xi + (y - yi) * (xj - xi) / (yj - yi):
-                    inside = not inside
-        out[k] = inside
+        out[k] = _in_ring(x, y, ring, m)
     return out
 
 
