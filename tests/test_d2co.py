@@ -166,6 +166,13 @@ def test_compiled_projection_matches_opencv(dist):
     assert np.abs(J_uv[:, :, :3]).max() > 100  # rotation columns are exercised (px/rad)
 
 
+def rendered_case(seed: int):
+    """Seed's rendered lamp: its true pose, distance tensor and the rng of its perturbed starts."""
+    T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+    _, dt = tensor_for(draw_frame(T, seed=seed), T)
+    return T, dt, np.random.default_rng(100 + seed)
+
+
 def test_compiled_optimizer_reaches_the_scipy_minimum():
     """scipy's least_squares (trf, Huber, t_z bound) is the reference: from the same
     perturbed starts the compiled trust-region optimizer ends at the same cost and pose
@@ -173,9 +180,7 @@ def test_compiled_optimizer_reaches_the_scipy_minimum():
     P, D = lamp_edges()
     rel, d_t, d_r, n_moved = [], [], [], 0
     for seed in range(3):
-        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
-        _, dt = tensor_for(draw_frame(T, seed=seed), T)
-        rng = np.random.default_rng(100 + seed)
+        T, dt, rng = rendered_case(seed)
         for _ in range(3):
             T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
             a = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=50, optimizer="lm")
@@ -209,11 +214,8 @@ def test_compiled_optimizer_honours_the_depth_bound():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_refinement_converges_back_from_perturbed_pose(seed):
-    T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
-    img = draw_frame(T, seed=seed)
-    _, dt = tensor_for(img, T)
+    T, dt, rng = rendered_case(seed)
     P, D = lamp_edges()
-    rng = np.random.default_rng(100 + seed)
     n_ok = 0
     for _ in range(4):
         T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
@@ -237,9 +239,7 @@ def test_stopping_on_motion_ends_fits_early_at_the_same_pose():
     P, D = lamp_edges()
     its, d_t, d_r = {"cap": [], "stop": []}, [], []
     for seed in range(3):
-        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
-        _, dt = tensor_for(draw_frame(T, seed=seed), T)
-        rng = np.random.default_rng(100 + seed)
+        T, dt, rng = rendered_case(seed)
         for _ in range(4):
             T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.02)
             a = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=100)
