@@ -699,7 +699,12 @@ def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
     whole = {}
     for iname, ref in stage.inputs.items():
         if ref.kind == "source":
-            if ref.name != "frame":
+            if ref.name == "frame_poses" and stage.per_frame:
+                # this batch's rows only: grouping the whole survey's pose table per task cost
+                # ~17 s of a batch's 18 s on a 20,000-frame survey (O(survey) per task)
+                poses = _source_value(ctx, pipeline, ref.name)
+                whole[iname] = poses.loc[poses.frame_id.isin(task.frame_ids)].reset_index(drop=True)
+            elif ref.name != "frame":
                 whole[iname] = _source_value(ctx, pipeline, ref.name)
         else:
             whole[iname] = upstream_value(ref, task.inputs[iname])
