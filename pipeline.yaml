@@ -289,18 +289,14 @@ stages:
       dpi: 100
     code: [stages/reports.py, lampflow/evaluation.py, lampflow/gbxml.py, stages/tensors.py, lampflow/templatedb.py]
 
-  timing:
-    function: lampflow.stages.reports:timing
+  tensor_comparison:
+    function: lampflow.stages.reports:tensor_comparison
     granularity: global
-    volatile: true                  # never cached: rendered from the cache's records at every publish
     inputs:
-      records: source.run_records
       rois: tensors.rois
       frame_samples: source.frame_samples
-      camera: source.camera
     outputs:
-      timing: files
-    publish: [timing]
+      comparison: json
     params:
       n_bins: 60                    # keep equal to tensors' params: the whole-image tensors timed here
       truncate_px: 30.0
@@ -308,5 +304,20 @@ stages:
       dt_mask: precise
       min_segment_px: 0.0
       whole_image_frames: 6         # sample frames on which the whole-image tensors are timed
+      parallel_rois: 2              # threads of the PAR column (tensors' parallel_rois)
+    code: [stages/reports.py, stages/tensors.py, lampflow/chamfer.py]
+
+  timing:
+    function: lampflow.stages.reports:timing
+    granularity: global
+    volatile: true                  # never cached: rendered from the cache's records at every publish
+    inputs:
+      records: source.run_records
+      comparison: tensor_comparison.comparison   # timed once, cached: a warm rerun does not re-time tensors
+      camera: source.camera
+    outputs:
+      timing: files
+    publish: [timing]
+    params:
       dpi: 100
-    code: [stages/reports.py, lampflow/chamfer.py]
+    code: [stages/reports.py]

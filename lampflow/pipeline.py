@@ -3,16 +3,18 @@
 The engine builds everything from this file alone. Loading checks, and reports
 as :class:`~lampflow.errors.PipelineError` naming the stage and field: unknown
 keys, a granularity or format that does not exist, an input naming an unknown
-source or stage output, a cycle, a function that cannot be imported, a code file
-that does not exist.
+source or stage output, a cycle, a function whose module cannot be found or does not
+define it (checked from the source; modules are imported when their stage runs), a code
+file that does not exist.
 """
 from __future__ import annotations
 
+import ast
 import difflib
 import graphlib
 import hashlib
 import importlib
-import inspect
+import importlib.util
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,8 +102,7 @@ class Pipeline:
         """SHA-256 of the stage's code files (its function's module always included)."""
         st = self.stages[name]
         files = list(st.code)
-        mod = import_object(st.function, f"stage '{name}': function")
-        src = inspect.getsourcefile(inspect.getmodule(mod))
+        src = _module_file(st.function, f"stage '{name}': function")
         if src and Path(src).resolve() not in files:
             files.append(Path(src).resolve())
         h = hashlib.sha256()
@@ -112,11 +113,59 @@ class Pipeline:
         return h.hexdigest()
 
 
-def import_object(spec: str, what: str):
-    """Import ``module:attr``; raise :class:`PipelineError` saying what failed."""
-    if ":" not in spec:
+def _split_spec(spec: str, what: str) -> tuple[str, str]:
+    if not isinstance(spec, str) or ":" not in spec:
         raise PipelineError(f"{what} {spec!r} must be 'module:function'")
     mod_name, attr = spec.split(":", 1)
+    return mod_name, attr
+
+
+def _module_file(spec: str, what: str) -> str | None:
+    """The source file of ``module:attr``'s module, found without running the module."""
+    mod_name, _ = _split_spec(spec, what)
+    try:
+        found = importlib.util.find_spec(mod_name)
+    except Exception as exc:  # noqa: BLE001 - a parent package that fails to import
+        raise PipelineError(f"{what} {spec!r}: cannot import module {mod_name!r} ({type(exc).__name__}: {exc})") from exc
+    if found is None:
+        raise PipelineError(f"{what} {spec!r}: cannot import module {mod_name!r} (ModuleNotFoundError: "
+                            f"No module named {mod_name!r})")
+    return found.origin if found.has_location else None
+
+
+def check_object(spec: str, what: str) -> None:
+    """Check that ``module:attr`` names a function, reading the module's source, not running it.
+
+    Loading the pipeline used to import every stage and loader module (trimesh, scipy, numba,
+    matplotlib, ...): 3.4 s of a 7.3 s warm rerun that then ran none of them (issue 10). A module
+    is imported when its stage or loader runs (:func:`import_object`); a module whose source is
+    not a ``.py`` file (compiled) is imported here to be checked.
+    """
+    src = _module_file(spec, what)
+    mod_name, attr = _split_spec(spec, what)
+    if not (src and src.endswith(".py")):
+        import_object(spec, what)
+        return
+    try:
+        tree = ast.parse(Path(src).read_bytes(), filename=src)
+    except (OSError, SyntaxError) as exc:
+        raise PipelineError(f"{what} {spec!r}: cannot import module {mod_name!r} ({type(exc).__name__}: {exc})") from exc
+    names = set()
+    for node in tree.body:      # top-level definitions, assignments and imports bind module attributes
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for t in (node.targets if isinstance(node, ast.Assign) else [node.target]):
+                names.update(n.id for n in ast.walk(t) if isinstance(n, ast.Name))
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names.update((a.asname or a.name).split(".")[0] for a in node.names)
+    if attr not in names:
+        raise PipelineError(f"{what} {spec!r}: module {mod_name!r} has no function {attr!r}")
+
+
+def import_object(spec: str, what: str):
+    """Import ``module:attr``; raise :class:`PipelineError` saying what failed."""
+    mod_name, attr = _split_spec(spec, what)
     try:
         mod = importlib.import_module(mod_name)
     except Exception as exc:  # noqa: BLE001 - report any import failure as a pipeline defect
@@ -140,7 +189,7 @@ def _parse_ref(stage: str, name: str, text: Any) -> InputRef:
 
 
 def load_pipeline(path: str | Path) -> Pipeline:
-    """Load and validate a pipeline file; import every stage function."""
+    """Load and validate a pipeline file; check every stage function exists (:func:`check_object`)."""
     path = Path(path).resolve()
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -158,7 +207,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
             raise PipelineError(f"{path}: source '{name}' is built into the engine")
         if not isinstance(s, dict) or "loader" not in s:
             raise PipelineError(f"{path}: source '{name}' needs a 'loader: module:function'")
-        import_object(s["loader"], f"source '{name}': loader")
+        check_object(s["loader"], f"source '{name}': loader")
         sources[name] = SourceSpec(name, s.get("field", name), s["loader"], bool(s.get("required", False)),
                                    s.get("default"))
 
@@ -229,7 +278,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
     except graphlib.CycleError as exc:
         raise PipelineError(f"{path}: the stages form a cycle: {' -> '.join(exc.args[1])}") from None
     for st in stages.values():
-        st.load_function()
+        check_object(st.function, f"stage '{st.name}': function")
     return Pipeline(path, root, sources, {n: stages[n] for n in order})
 
 

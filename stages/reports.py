@@ -9,7 +9,8 @@ without a Software/date stamp, every table is sorted, no randomness).
 ``timing`` (global, **volatile**: run at every publish from the cache's metadata records,
 never cached) writes ``timing.html`` and ``timing.json``: per-stage times and memory, the
 cache size, and the paper's Table 3 / Table 4 comparison of the distance tensors over the
-whole image and over the ROIs. ``index.html`` links to it (a cached page cannot embed
+whole image and over the ROIs. That comparison is timed by the cached global stage
+``tensor_comparison`` (once per survey and parameters, not at every publish). ``index.html`` links to it (a cached page cannot embed
 volatile data).
 
 Files of ``reports`` (output ``report``, format ``files``)
@@ -110,6 +111,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import copy
 import json
 import math
 import time
@@ -1075,25 +1077,34 @@ def build_reports(detections: pd.DataFrame, candidates: pd.DataFrame, rois: pd.D
 
 # ------------------------------------------------------------------------------ timing (volatile)
 TENSOR_STEPS = ("edge", "dist", "rec", "integ", "smth", "total")
+TIMING_DEFAULTS = {"n_bins": 60, "truncate_px": 30.0, "penalty_px_per_bin": 0.5, "dt_mask": "precise",
+                   "min_segment_px": 0.0, "whole_image_frames": 6, "parallel_rois": 2, "dpi": 100}
 
 
-def _tensor_comparison(rois: pd.DataFrame, frame_samples: dict, records: dict, params: dict) -> dict:
-    """Paper Tables 3 and 4 on the sample frames: whole-image tensors vs the frame's ROIs.
+def tensor_comparison(rois: pd.DataFrame, frame_samples: dict, params: dict) -> dict:
+    """Global cached stage ``tensor_comparison``: paper Tables 3 and 4 on the sample frames,
+    whole-image tensors vs the frame's ROIs.
 
     Both are timed here, one after the other in this process (the ROIs once sequentially and once
     in ``parallel_rois`` threads: the PAR column), so the two columns share the machine's load; the
-    ROI times the tensors stage recorded during the run are reported alongside."""
+    ROI times the tensors stage recorded (``rois``) are reported alongside. Cached, not part of the
+    volatile ``timing`` page: re-timing whole-image tensors at every publish was 2.5 s of a 7.3 s
+    warm rerun of 600 lab frames (issue 10); the page adds the run records' stage times to it.
+
+    Parameters: ``n_bins, truncate_px, penalty_px_per_bin, dt_mask, min_segment_px`` (as the
+    tensors stage), ``whole_image_frames`` (at most this many samples timed), ``parallel_rois``.
+    Returns ``{"comparison": {...}}`` (format json): ``samples`` (``frame_id``, ``whole``,
+    ``rois``, ``rois_recorded``: per-step ms, MB, pixels), the means and ratios, ``per_frame``
+    (ROI ms summed per frame, from ``rois``).
+    """
+    params = {**TIMING_DEFAULTS, **(params or {})}
+    rois = rois if rois is not None and len(rois) else pd.DataFrame({"frame_id": []})
     from lampflow import chamfer
     from lampflow.stages.tensors import build_roi_tensors
 
     opts = {"n_bins": int(params["n_bins"]), "truncate_px": float(params["truncate_px"]),
             "penalty_px_per_bin": float(params["penalty_px_per_bin"]), "dt_mask": params["dt_mask"],
             "min_segment_px": float(params["min_segment_px"])}
-    fr = records.get("frames")
-    stage_s = {}
-    if fr is not None and len(fr):
-        t = fr[fr["stage"] == "tensors"]
-        stage_s = dict(zip(t["frame_id"].astype(int), t["seconds"].astype(float)))
     samples = []
     if frame_samples:   # warm-up, untimed: compiled kernels loaded and buffers touched before anything is timed
         chamfer.build_tensors(np.asarray(frame_samples[sorted(frame_samples)[0]]), None, **opts)
@@ -1112,8 +1123,7 @@ def _tensor_comparison(rois: pd.DataFrame, frame_samples: dict, records: dict, p
         if len(r):
             recorded = {f"{k}_ms": float(r[f"{k}_ms"].sum()) for k in TENSOR_STEPS}
             recorded.update(n=int(len(r)), mb=float((r["bytes_dt3"] + r["bytes_idt3"] + r["bytes_smooth"]).sum()) / 2**20,
-                            pixels=int(((r["x1"] - r["x0"]) * (r["y1"] - r["y0"])).sum()),
-                            stage_ms=1e3 * stage_s[int(fid)] if int(fid) in stage_s else None)
+                            pixels=int(((r["x1"] - r["x0"]) * (r["y1"] - r["y0"])).sum()))
             boxes = [tuple(int(v) for v in b) for b in r[["x0", "y0", "x1", "y1"]].to_numpy()]
             Ts = build_roi_tensors(img, boxes, opts, 1)
             now = {f"{k}_ms": float(sum(t.timings_ms[k] for t in Ts)) for k in TENSOR_STEPS}
@@ -1133,10 +1143,11 @@ def _tensor_comparison(rois: pd.DataFrame, frame_samples: dict, records: dict, p
     if len(rois):
         per_frame = {int(k): float(v) for k, v in rois.groupby("frame_id")["total_ms"].sum().items()}
     all_whole = [s["whole"]["total_ms"] for s in samples]
-    return {"samples": samples, "mean_whole_ms": mw, "mean_rois_ms": mr, "mean_rois_par_ms": mp,
-            "mean_rois_recorded_ms": mrec, "ratio": _ratio(mr, mw) if with_roi else None,
-            "ratio_par": _ratio(mp, mw) if with_roi else None,
-            "mean_whole_all_samples_ms": float(np.mean(all_whole)) if all_whole else None, "per_frame": per_frame}
+    return {"comparison": _clean({
+        "samples": samples, "mean_whole_ms": mw, "mean_rois_ms": mr, "mean_rois_par_ms": mp,
+        "mean_rois_recorded_ms": mrec, "ratio": _ratio(mr, mw) if with_roi else None,
+        "ratio_par": _ratio(mp, mw) if with_roi else None,
+        "mean_whole_all_samples_ms": float(np.mean(all_whole)) if all_whole else None, "per_frame": per_frame})}
 
 
 def _stage_table(records: dict) -> dict:
@@ -1175,12 +1186,12 @@ def tensor_time_figure(per_frame: dict, records: dict, comparison: dict, dpi: in
     s = comparison["samples"]
     if s:
         ax.scatter([x["frame_id"] for x in s], [x["whole"]["total_ms"] for x in s], marker="s", s=30, color="#d43d3d",
-                   zorder=3, label="whole image (samples, report time)")
+                   zorder=3, label="whole image (samples, timed after the run)")
         r = [x for x in s if x["rois"]]
         if r:
             ax.scatter([x["frame_id"] for x in r], [x["rois"]["total_ms"] for x in r], marker="s", s=30,
                        facecolors="white", edgecolors="#3b7dd8", lw=1.5, zorder=3,
-                       label="ROIs (samples, report time)")
+                       label="ROIs (samples, timed after the run)")
     ax.set_xlabel("frame")
     ax.set_ylabel("DT3 + IDT3 time (ms)")
     ax.set_yscale("symlog", linthresh=10)
@@ -1252,11 +1263,12 @@ def timing_html(doc: dict, plot: bytes) -> bytes:
              '<section><h2>Distance tensors per frame</h2><figure>' + _img(plot, "tensor time per frame")
              + "<figcaption>DT3<sub>V</sub> + IDT3<sub>V</sub> time per frame over the ROIs and the tensors stage's "
                "wall time per frame, as recorded in the run; squares: whole image and ROIs of the sample frames "
-               "timed together at report time (log scale above 10 ms).</figcaption></figure></section>",
+               "timed together once the survey's ROIs were computed (log scale above 10 ms).</figcaption></figure></section>",
              '<section><h2>Whole image vs ROIs (paper Table 3), ms</h2><table><tr><th>image</th><th></th>'
              + hdr + "<th>PAR</th></tr>" + "".join(t3) + '</table><p class="note">Edge: LSD + orientation images, Dist: '
              "distance transforms, Rec: orientation recursion, Integ: integral images, Smth: D²CO smoothing. "
-             "<i>Whole</i> and <i>ROIs</i>: timed now, one after the other in one process with the tensors stage's "
+             "<i>Whole</i> and <i>ROIs</i>: timed once the survey's ROIs were computed (cached stage "
+             "<code>tensor_comparison</code>, not re-timed on a rerun), one after the other in one process with the tensors stage's "
              "parameters (ROIs: summed over the frame's ROIs; PAR: wall time with the ROIs in "
              f'{doc.get("parallel_rois", 2)} threads), so they share the same machine load. <i>ROIs, in the run</i>: '
              "as the tensors stage recorded them (PAR: its wall time on the frame), under the run's load.</p>"
@@ -1268,32 +1280,39 @@ def timing_html(doc: dict, plot: bytes) -> bytes:
     return "\n".join(parts).encode()
 
 
-def timing(records: dict, rois: pd.DataFrame, frame_samples: dict, camera, params: dict) -> dict:
+def timing(records: dict, comparison: dict, camera, params: dict) -> dict:
     """Volatile global stage ``timing``: per-stage time and memory, tensors whole image vs ROIs.
 
     Parameters
     ----------
     records : the engine's ``run_records`` (entries, per-frame seconds, cache size).
-    rois : ``tensors.rois`` of all frames (ROI sub-step times, ms, and tensor bytes).
-    frame_samples : {frame_id: image}: the frames the whole-image tensors are timed on.
+    comparison : the cached ``tensor_comparison`` (paper Tables 3 / 4 on the sample frames);
+        the tensors stage's recorded wall time of each sample frame is added from ``records``.
     camera : the survey camera (image size, for the record).
-    params : ``n_bins, truncate_px, penalty_px_per_bin, dt_mask, min_segment_px`` (as the
-        tensors stage), ``whole_image_frames`` (at most this many samples timed), ``dpi``.
+    params : ``parallel_rois`` (for the page's note), ``dpi``.
 
     Returns
     -------
     ``{"timing": {"timing.html": …, "timing.json": …, "tensor_times.png": …}}``
     """
-    p = {"n_bins": 60, "truncate_px": 30.0, "penalty_px_per_bin": 0.5, "dt_mask": "precise", "min_segment_px": 0.0,
-         "whole_image_frames": 6, "parallel_rois": 2, "dpi": 100, **(params or {})}
-    rois = rois if rois is not None and len(rois) else pd.DataFrame({"frame_id": []})
-    comparison = _tensor_comparison(rois, frame_samples, records, p)
+    p = {**TIMING_DEFAULTS, **(params or {})}
+    comparison = copy.deepcopy(comparison)
+    fr = records.get("frames")
+    stage_s = {}
+    if fr is not None and len(fr):
+        t = fr[fr["stage"] == "tensors"]
+        stage_s = dict(zip(t["frame_id"].astype(int), t["seconds"].astype(float)))
+    for smp in comparison["samples"]:
+        if smp["rois_recorded"]:
+            fid = int(smp["frame_id"])
+            smp["rois_recorded"]["stage_ms"] = 1e3 * stage_s[fid] if fid in stage_s else None
+    per_frame = {int(k): float(v) for k, v in comparison["per_frame"].items()}
     import os
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     doc = {"cache_bytes": int(records.get("cache_bytes") or 0), "stages": _stage_table(records),
            "load_average": list(load) if load else None, "cpu_count": os.cpu_count(),
            "tensors": comparison, "parallel_rois": int(p["parallel_rois"]), "image_size": [int(camera.width), int(camera.height)] if camera is not None else None}
-    plot = tensor_time_figure(comparison["per_frame"], records, comparison, int(p["dpi"]))
+    plot = tensor_time_figure(per_frame, records, comparison, int(p["dpi"]))
     doc = _clean(doc)
     return {"timing": {"timing.json": (json.dumps(doc, indent=1) + "\n").encode(), "tensor_times.png": plot,
                        "timing.html": timing_html(doc, plot)}}

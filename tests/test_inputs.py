@@ -141,6 +141,32 @@ def test_pipeline_missing_function_is_an_error(tmp_path):
         load_pipeline(p)
 
 
+def test_pipeline_checks_stage_functions_without_running_their_modules(tmp_path):
+    """Loading a pipeline reads the stage modules' source: a warm rerun imports only what it runs."""
+    (tmp_path / "lazy_stages.py").write_text(textwrap.dedent("""
+        import pathlib
+        pathlib.Path(__file__).with_name("imported.txt").write_text("yes")
+        from toy_stages import brightness as shine
+        def count(params):
+            return {}
+    """))
+    p = _write_pipeline(tmp_path, """
+        stages:
+          a: {function: "lazy_stages:count", granularity: global, outputs: {out: parquet}}
+          b: {function: "lazy_stages:shine", granularity: global, outputs: {out: parquet}}
+    """)
+    pipe = load_pipeline(p)
+    assert pipe.code_digest("a") == pipe.code_digest("b")      # both hash lazy_stages.py
+    assert not (tmp_path / "imported.txt").exists()
+    assert pipe.stages["a"].load_function()(params={}) == {} and (tmp_path / "imported.txt").exists()
+    p.write_text(p.read_text().replace("lazy_stages:shine", "lazy_stages:glow"))
+    with pytest.raises(PipelineError, match="no function 'glow'"):
+        load_pipeline(p)
+    p.write_text(p.read_text().replace("lazy_stages:glow", "no_such_module:glow"))
+    with pytest.raises(PipelineError, match="cannot import module 'no_such_module'"):
+        load_pipeline(p)
+
+
 def test_shipped_pipeline_loads():
     pipe = load_pipeline(Path(__file__).resolve().parent.parent / "pipeline.yaml")
     assert "templates" in pipe.stages

@@ -27,7 +27,7 @@ from lampflow.catalogue import load_catalogue
 from lampflow.cli import main as lampflow_main
 from lampflow.evaluation import GroundTruth
 from lampflow.transforms import make_pose, pose_to_row, poses_from_table
-from lampflow.stages.reports import build_reports, timing
+from lampflow.stages.reports import build_reports, tensor_comparison, timing
 from test_engine import run_ids
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -192,7 +192,7 @@ FAST = """params:
   tensors: {view_neighbours: 2}
   selection: {depth_search_steps: 0, view_neighbours: 2}
   refinement: {max_iterations: 10, runner_up_margin: 0.0, max_points: 150}
-  timing: {whole_image_frames: 2}
+  tensor_comparison: {whole_image_frames: 2}
 """
 N_FRAMES = 8
 
@@ -273,7 +273,7 @@ def test_outputs_and_timing_files(run_survey):
     assert {"candidates", "tensors", "selection", "refinement", "reports"} <= set(t["stages"])
     assert t["stages"]["tensors"]["frames"] == N_FRAMES and t["stages"]["tensors"]["frame_median_ms"] > 0
     assert t["cache_bytes"] >= sum(v["bytes"] for v in t["stages"].values()) > 0
-    assert len(t["tensors"]["samples"]) == 2          # timing: {whole_image_frames: 2}
+    assert len(t["tensors"]["samples"]) == 2          # tensor_comparison: {whole_image_frames: 2}
     assert all(s["whole"]["pixels"] == 640 * 480 for s in t["tensors"]["samples"])
     rois = pd.concat([pd.read_parquet(f) for f in (cache / "objects" / "tensors").glob("*/rois.parquet")])
     for s in t["tensors"]["samples"]:          # the ROIs timed at report time are the run's ROIs of that frame
@@ -348,7 +348,9 @@ def test_timing_on_constructed_records():
          "bytes": 10, "run_id": "r2", "host": "h", "started": 2.0}])
     frames = pd.DataFrame({"stage": ["tensors"] * 4, "frame_id": [5, 6, 7, 8], "seconds": [0.01, 0.02, 0.03, 0.04]})
     records = {"entries": entries, "frames": frames, "cache_bytes": 123456}
-    out = timing(records, rois, {7: img}, _camera(), {"whole_image_frames": 1})["timing"]
+    comparison = tensor_comparison(rois, {7: img}, {"whole_image_frames": 1})["comparison"]
+    comparison = json.loads(json.dumps(comparison))      # as the cache's json format hands it on
+    out = timing(records, comparison, _camera(), {})["timing"]
     doc = json.loads(out["timing.json"])
     t = doc["stages"]["tensors"]
     assert (t["entries"], t["frames"], t["runs"], t["bytes"]) == (2, 4, 2, 4000)
