@@ -127,8 +127,9 @@ stages:
       view_neighbours: 4        # template views nearest the PnP line of sight that bound the ROI
       merge_rois: auto          # auto: merge overlapping ROIs when the union has no more pixels | never | always
       parallel_rois: 2          # threads over the ROIs of a frame (paper's PAR); at most the task's thread budget (cores // workers); results identical
-      store_smooth: float32     # stored dt3_smooth dtype: float32 = refinement's input bit-exact; float16 = 0.7 MB/frame less
-                                # (DT3 is stored float16, IDT3 not at all: roi_tensors integrates; stages/tensors.py)
+      store_smooth: residual    # refinement's smoothed DT3: residual = int16 float32-minus-float16 bits of DT3, rebuilt bit-exact by tensors.roi_array;
+                                # vs float32 (dt3_smooth stored), lab s303 / demo 30 frames (/tmp/s6d/ab.py): 2.75 -> 1.36 / 2.14 -> 1.03 MB/frame, write CPU
+                                # 0.66x / 0.68x, stage+readers CPU 0.91x / 0.85x, same bits in; float16 = lossy. (DT3 is stored float16, IDT3 not at all: roi_tensors integrates)
     code: [stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
 
   selection:

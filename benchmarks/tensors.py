@@ -14,7 +14,10 @@ the same process, alternating on the same image with the same 60 bins:
 
 * whole frame: :func:`lampflow.chamfer.build_tensors` (Table 3 "Whole" row),
 * ROIs: the ``tensors`` stage with ``parallel_rois=1`` (sub-step times summed over
-  the frame's ROIs: the "ROIs" row), and the wall clock of the same ROIs' tensors
+  the frame's ROIs: the "ROIs" row; :func:`lampflow.chamfer.build_tensors` with IDT3 and
+  the float32 smoothing, as the paper's table counts them), beside it the CPU of what the
+  stage actually computes (``roi_stored_ms_median``: the fused float16 + ``store_smooth``
+  pass of :func:`lampflow.chamfer.stored_tensors`, no IDT3), and the wall clock of the same ROIs' tensors
   in a pool of 2 threads (PAR; the serial wall clock is reported beside it),
 * openfdcm 0.10.0 (``pip install openfdcm==0.10.0``, benchmark-only): its
   ``build_cpu_featuremap`` — per-orientation DT, orientation propagation and line
@@ -282,7 +285,7 @@ def main(argv=None) -> int:
         r = out["rois"]
         boxes = [tuple(b) for b in r[["x0", "y0", "x1", "y1"]].itertuples(index=False)]
         segs = chamfer.detect_segments(img)
-        whole, roi, ours, ofdcm, par = [], [], [], [], []
+        whole, roi, ours, ofdcm, par, stored = [], [], [], [], [], []
         for _ in range(R):  # interleaved repeats
             W = chamfer.build_tensors(img, None, **whole_opts)
             whole.append({"wall": dict(W.timings_ms), "cpu": dict(W.cpu_ms)})
@@ -298,6 +301,11 @@ def main(argv=None) -> int:
                         "cpu": {s_: sum(x.cpu_ms[s_] for x in res_r) for s_ in STEPS},
                         "serial_wall": serial_wall})
             del res_r
+            # what the stage computes: float16 DT3 + its stored smoothing form, one fused pass
+            # (chamfer.stored_tensors; no IDT3 — the reader integrates)
+            res_s = build_roi_tensors(img, boxes, p, workers=1, stored=True)
+            stored.append(sum(x.cpu_ms["total"] for x in res_s))
+            del res_s
             t = time.perf_counter()
             build_roi_tensors(img, boxes, p, workers=2)
             par.append(1e3 * (time.perf_counter() - t))
@@ -313,7 +321,7 @@ def main(argv=None) -> int:
         rw = min(roi, key=lambda x: x["wall"]["total"])["wall"]
         rows.append({
             "frame": fi, "whole": wc, "roi": rc, "whole_wall": ww, "roi_wall": rw,
-            "par": min(par), "serial_wall": min(x["serial_wall"] for x in roi),
+            "par": min(par), "serial_wall": min(x["serial_wall"] for x in roi), "roi_stored_cpu": min(stored),
             "ratio": rc["total"] / wc["total"], "ratio_wall": rw["total"] / ww["total"],
             "ratio_par": min(par) / ww["total"],
             "whole_mb": whole_mb, "roi_mb": float(r.bytes_dt3.sum()) / MIB, "n_rois": len(r),
@@ -340,6 +348,8 @@ def main(argv=None) -> int:
                         "shared machine. PAR is wall clock (parallelism)."),
         "whole_ms_median": med([x["whole"]["total"] for x in rows]),
         "roi_ms_median": med([x["roi"]["total"] for x in rows]),
+        "roi_stored_ms_median": med(col("roi_stored_cpu")),  # the stage's stored form (store_smooth)
+        "store_smooth": p["store_smooth"],
         "roi_over_whole": mean(col("ratio")),
         "roi_over_whole_median": med(col("ratio")),
         "whole_wall_ms_median": med([x["whole_wall"]["total"] for x in rows]),
@@ -427,6 +437,9 @@ def main(argv=None) -> int:
           f"on the {len(multi)} multi-ROI frames {res['par_over_serial_multi_roi_mean']:.3f}); "
           f"{res['rois_per_frame_median']:.0f} ROIs/frame covering {100 * res['roi_area_fraction_mean']:.1f} % "
           f"of the frame; ROI planning {res['roi_plan_ms_median']:.1f} ms/frame (not in TOTAL)")
+    print(f"ROIs as the stage computes them (store_smooth: {res['store_smooth']}; float16 DT3 + stored smoothing "
+          f"form, no IDT3): {res['roi_stored_ms_median']:.1f} ms/frame CPU (median) vs the ROIs row's "
+          f"{res['roi_ms_median']:.1f}")
     print("ROI/whole per sub-step (mean over frames): " + ", ".join(
         f"{k} {v:.3f}" for k, v in res["roi_over_whole_steps_mean"].items()))
     print("Table 4 layout (MiB, one float32 tensor DT3_V)")

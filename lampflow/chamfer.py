@@ -33,7 +33,12 @@ penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
 ``segment_costs_direct(edge_segs_px, box, query_px)``: ``segment_costs(segment_tensors(...), query_px)``
     evaluated at the query segments' pixels only (exact Euclidean DT; the selection's backward term).
 ``float16_tensors(dt3, smooth_float32=False)``: float16 DT3 and (float16 or float32) smoothed DT3
-    in one pass — the tensors stage's stored form; ``integral_images`` also takes a float16 DT3.
+    in one pass; ``integral_images`` also takes a float16 DT3.
+``stored_tensors(image, box, ..., store="float32"|"float16"|"residual")``: the tensors stage's
+    stored form, :func:`build_tensors` + the casts in one fused pass (same bits): float16 DT3 and
+    the smoothed DT3 (float32 / float16), or ``dt3_res`` (int16: float32 bits of DT3 minus those
+    of its float16); ``dt3_from_residual`` / ``smooth_from_residual`` give the float32 DT3 / the
+    float32 smoothed DT3 back bit for bit.
 ``sample_tensor(tensor, origin, u, v, theta)``: bilinear in (u, v), linear-cyclic in
     orientation (D2CO's residual lookup); off-tensor points get ``truncate_px``.
 ``direction_bin(theta, n_bins)`` / ``normal_to_direction(phi)``.
@@ -69,6 +74,15 @@ and the per-window DTs share one aligned scratch buffer. Measured against the mo
 without them on the 12 office frames of benchmarks/tensors.py and their ROIs (warm
 memory, CPU ms, median of frames, min of 5): ROIs 20.6 → 18.9 ms per frame (Edge
 5.7 → 4.0), whole frame 151 → 148 ms; same bits in every tensor.
+The stored form (:func:`stored_tensors`) never builds the (N, h, w) float32 DT and DT3:
+build_tensors fills, copies into, recurses over and then converts tensors larger than the
+cache (4 passes over memory, and fresh pages to fault in for each). It keeps the window DTs
+(7 % of the ROI's N·h·w on lab frames) in one buffer and runs truncation, recursion and the
+conversion image row by image row on an (N, w) row in cache (:func:`_rows_kernel`; the
+float16 rounding in a branch-free form that vectorizes, the exact one for values outside its
+range). Lab s303, 30 frames, in-process A/B (/tmp/s6d/ab.py, load 21–29): the stage's
+compute 33.1 → 26.6 ms per frame with the float32 layout unchanged (together with that
+stage's array-based ROI planning; 23.2 with ``store="residual"``).
 """
 from __future__ import annotations
 
@@ -88,6 +102,7 @@ __all__ = [
     "orientation_recursion", "integral_images", "smooth_orientation",
     "minor_offsets", "segment_costs", "template_cost", "sample_tensor", "segment_tensors",
     "shift_costs", "raster_segments", "segment_costs_direct", "float16_tensors",
+    "stored_tensors", "dt3_from_residual", "smooth_from_residual",
 ]
 
 
@@ -819,6 +834,9 @@ class DistanceTensors:
     timings_ms: dict = field(default_factory=dict)
     #: the same steps in CPU time of the computing thread, ms (= wall time on an idle machine)
     cpu_ms: dict = field(default_factory=dict)
+    #: only from :func:`stored_tensors` with ``store="residual"``: (N, h, w) int16 (int32 if
+    #: needed) float32 bits of DT3 minus those of its float16 ``dt3``
+    dt3_res: np.ndarray | None = None
 
     def _shape(self):
         return (self.dt3 if self.dt3 is not None else self.idt3).shape
@@ -894,6 +912,272 @@ def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = Non
                            truncate_px=float(truncate_px),
                            penalty_px_per_bin=float(penalty_px_per_bin),
                            segments=segs_frame, timings_ms=timings, cpu_ms=cpu)
+
+
+# --------------------------------------------------------------------------- stored form, fused
+#: ``store`` modes of :func:`stored_tensors` (kernel codes)
+_STORE_MODES = {"float32": 0, "float16": 1, "residual": 2}
+_F16_TABLE_BITS = _F16_TABLE.view(np.uint32)
+
+
+def _window_dts(windows, truncate_px: float, mask) -> tuple[np.ndarray, np.ndarray]:
+    """The DT of every :func:`edge_windows` window into one flat float32 buffer.
+
+    Each window's DT starts on a 64-byte boundary of the buffer — the aligned destination
+    :func:`windowed_distance_transforms` gives OpenCV, so the values are the same bits.
+    Returns ``(buf, meta)``: meta (G, 6) int64 rows bin, x0, y0, x1, y1, offset into buf.
+    """
+    meta = np.zeros((len(windows), 6), np.int64)
+    off = 0
+    for g, (b, (x0, y0, x1, y1), win) in enumerate(windows):
+        meta[g] = (b, x0, y0, x1, y1, off)
+        off += -(-win.size // 16) * 16  # next window on a 64-byte boundary
+    buf = _aligned_empty((max(off, 16),))
+    msk = _dist_mask(mask)
+    for (b, _, win), m in zip(windows, meta):
+        o = int(m[5])
+        cv2.distanceTransform(win, cv2.DIST_L2, msk, dst=buf[o:o + win.size].reshape(win.shape))
+    return buf, meta
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _f16_fast(u):
+    # _f16_bits without branches, for the values DT3 takes (zero and normal halves; the
+    # select form vectorizes, _f16_bits' branches do not): (float16 bits, float32 bits of that
+    # float16, 1 if ``u`` is outside that range — the caller then uses _f16_bits)
+    s = (u >> 16) & 0x8000
+    a = u & 0x7FFFFFFF
+    normal = a >= 0x38800000
+    hb = (s | ((a - 0x38000000 + 0xFFF + ((a >> 13) & 1)) >> 13)) if normal else s
+    back = ((s << 16) | (((hb & 0x7FFF) << 13) + 0x38000000)) if normal else (s << 16)
+    other = (a >= 0x477FF000) | ((a >= 0x33000000) & (a < 0x38800000))
+    return hb, back, other
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_kernel(buf, meta, h, t, d, mode, row, row_bits, srow, srow_bits, tbits, d16, aux32, aux16):
+    # DT3 row by row, then its stored form (one pass over the tensor, the rows stay in cache):
+    # per image row y, ``row`` (N, w) gets the truncated per-bin DT of the windows crossing y
+    # (t elsewhere: windowed_distance_transforms' values), then the orientation recursion of
+    # _recursion_kernel — the same operations on each pixel in the same order, so the same
+    # bits — then d16 = float16 bits of DT3 and, by ``mode``: 0 aux32 = smoothed DT3
+    # (_smooth_kernel's expression), 1 aux16 = its float16 bits, 2 aux16 = the residual
+    # int16 (float32 bits of DT3 − float32 bits of its float16). Returns False when a
+    # residual does not fit int16 (the caller then recomputes it in int32).
+    n, w = row.shape
+    G = meta.shape[0]
+    steps = n + n // 2  # 1.5 cycles each way (FDCM)
+    fits = True
+    for y in range(h):
+        for i in range(n):
+            for x in range(w):
+                row[i, x] = t
+        for g in range(G):
+            y0, y1 = meta[g, 2], meta[g, 4]
+            if y0 <= y < y1:
+                b, x0, x1 = meta[g, 0], meta[g, 1], meta[g, 3]
+                base = meta[g, 5] + (y - y0) * (x1 - x0) - x0
+                for x in range(x0, x1):
+                    v = buf[base + x]
+                    row[b, x] = v if v < t else t
+        for k in range(1, steps + 1):  # forward: i gets i-1
+            i = k % n
+            j = (k - 1) % n
+            for x in range(w):
+                a = row[i, x]
+                c = row[j, x] + d
+                row[i, x] = c if c < a else a
+        for k in range(steps, 0, -1):  # backward: i gets i+1
+            i = (k - 1) % n
+            j = k % n
+            for x in range(w):
+                a = row[i, x]
+                c = row[j, x] + d
+                row[i, x] = c if c < a else a
+        for i in range(n):
+            a_ = (i - 1) % n
+            b_ = (i + 1) % n
+            other = False
+            ub = row_bits[i]
+            dd = d16[i, y]  # 1-d rows: the pixel loops below vectorize (3-d stores did not: 3x slower)
+            if mode == 2:  # (and the mode tests stay outside the pixel loops)
+                rr = aux16[i, y]
+                for x in range(w):
+                    hb, back, o = _f16_fast(ub[x])
+                    r = np.int64(ub[x]) - np.int64(back)
+                    dd[x] = hb
+                    rr[x] = r
+                    other |= o | (r < -32768) | (r > 32767)
+            else:
+                for x in range(w):
+                    hb, back, o = _f16_fast(ub[x])
+                    dd[x] = hb
+                    other |= o
+            if other:  # the exact conversion, element by element
+                for x in range(w):
+                    hb = _f16_bits(row_bits[i, x])
+                    d16[i, y, x] = hb
+                    if mode == 2:
+                        r = np.int64(row_bits[i, x]) - np.int64(tbits[hb])
+                        if r < -32768 or r > 32767:
+                            fits = False
+                            r = 0
+                        aux16[i, y, x] = r
+            if mode == 0:
+                ss = aux32[i, y]
+                ra, rb, ri = row[a_], row[b_], row[i]
+                for x in range(w):
+                    ss[x] = np.float32(0.25) * (ra[x] + rb[x]) + np.float32(0.5) * ri[x]
+            elif mode == 1:
+                other = False
+                ra, rb, ri = row[a_], row[b_], row[i]
+                for x in range(w):
+                    srow[x] = np.float32(0.25) * (ra[x] + rb[x]) + np.float32(0.5) * ri[x]
+                ss16 = aux16[i, y]
+                for x in range(w):
+                    hb, back, o = _f16_fast(srow_bits[x])
+                    ss16[x] = hb
+                    other |= o
+                if other:
+                    for x in range(w):
+                        aux16[i, y, x] = _f16_bits(srow_bits[x])
+    return fits
+
+
+@numba.njit(cache=True, nogil=True)
+def _from_residual_kernel(d16, res, tbits, out_bits):
+    # float32 bits of DT3 from its float16 bits and the residual (inverse of _rows_kernel's mode 2)
+    for p in range(d16.shape[0]):
+        out_bits[p] = np.uint32(np.int64(tbits[d16[p]]) + np.int64(res[p]))
+
+
+def stored_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = None, *,
+                   n_bins: int = 60, truncate_px: float = 30.0, penalty_px_per_bin: float = 0.5,
+                   dt_mask="precise", min_segment_px: float = 0.0,
+                   store: str = "float32") -> DistanceTensors:
+    """The tensors stage's stored form of :func:`build_tensors`' tensors, computed in one pass.
+
+    ``dt3`` is DT3 as float16 (``build_tensors(...).dt3.astype(float16)``, same bits) and, by
+    ``store``: ``"float32"`` ``dt3_smooth`` = ``build_tensors(...).dt3_smooth`` (same bits);
+    ``"float16"`` its float16; ``"residual"`` no ``dt3_smooth`` but ``dt3_res``, from which
+    :func:`dt3_from_residual` gives back the float32 DT3 bit for bit (and
+    :func:`smooth_from_residual` the float32 smoothed DT3). ``idt3`` is None.
+
+    Same steps as :func:`build_tensors`, but after the per-window DTs (:func:`_window_dts`)
+    the truncation, orientation recursion and storage conversion run image row by image row
+    in one numba kernel (:func:`_rows_kernel`) on an (N, w) row that stays in cache: the
+    float32 (N, h, w) DT and DT3 are never materialised (build_tensors fills, copies into,
+    recurses over and converts a tensor that does not fit the cache, 4 passes over memory).
+    ``timings_ms`` / ``cpu_ms``: ``edge`` (LSD and windows), ``dist`` (the window DTs),
+    ``rec`` (the fused kernel: recursion and conversion), ``integ`` = ``smth`` = 0, ``total``.
+    """
+    if store not in _STORE_MODES:
+        raise ValueError(f"store must be one of {sorted(_STORE_MODES)}, not {store!r}")
+    H, W = image.shape[:2]
+    if box is None:
+        box = (0, 0, W, H)
+    x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+    x1, y1 = min(int(box[2]), W), min(int(box[3]), H)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty box {box} for a {W}×{H} image")
+    t, c = [time.perf_counter()], [time.thread_time()]
+
+    def tick():
+        t.append(time.perf_counter())
+        c.append(time.thread_time())
+
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+    h, w = crop.shape
+    segs = detect_segments(crop, min_segment_px)
+    windows = edge_windows(segs, crop.shape, n_bins, truncate_px)
+    tick()
+    buf, meta = _window_dts(windows, truncate_px, dt_mask)
+    tick()
+    mode = _STORE_MODES[store]
+    row = np.empty((n_bins, w), np.float32)
+    srow = np.empty(w, np.float32)
+    d16 = np.empty((n_bins, h, w), np.uint16)
+    aux32 = np.empty((n_bins, h, w) if mode == 0 else (0, 0, 0), np.float32)
+    aux16 = np.empty((n_bins, h, w) if mode else (0, 0, 0), np.uint16 if mode == 1 else np.int16)
+    fits = _rows_kernel(buf, meta, h, np.float32(truncate_px), np.float32(penalty_px_per_bin), mode,
+                        row, row.view(np.uint32), srow, srow.view(np.uint32), _F16_TABLE_BITS,
+                        d16, aux32, aux16)
+    dt3 = d16.view(np.float16)
+    res = None
+    if mode == 2:
+        res = aux16
+        if not fits:  # a DT3 value whose float16 is far from it (float16 subnormals: a penalty
+            # < 6e-5 px per bin): recompute, i.e. rebuild the float32 DT3 the slow way
+            T = build_tensors(image, box, n_bins=n_bins, truncate_px=truncate_px,
+                              penalty_px_per_bin=penalty_px_per_bin, dt_mask=dt_mask, smooth=False,
+                              min_segment_px=min_segment_px, integral=False)
+            res = (T.dt3.view(np.int32).astype(np.int64)
+                   - _F16_TABLE_BITS[d16].astype(np.int64)).astype(np.int32)
+    tick()
+    names = ("edge", "dist", "rec")
+    timings = {k: 1e3 * (b - a) for k, a, b in zip(names, t[:-1], t[1:])}
+    cpu = {k: 1e3 * (b - a) for k, a, b in zip(names, c[:-1], c[1:])}
+    for dct, s in ((timings, t), (cpu, c)):
+        dct.update(integ=0.0, smth=0.0, total=1e3 * (s[-1] - s[0]))
+    return DistanceTensors(dt3=dt3, idt3=None,
+                           dt3_smooth=(aux32 if mode == 0 else aux16.view(np.float16) if mode == 1 else None),
+                           origin=(x0, y0), truncate_px=float(truncate_px),
+                           penalty_px_per_bin=float(penalty_px_per_bin),
+                           segments=segs + np.array([x0, y0, x0, y0], np.float32),
+                           timings_ms=timings, cpu_ms=cpu, dt3_res=res)
+
+
+def dt3_from_residual(dt3_f16: np.ndarray, res: np.ndarray) -> np.ndarray:
+    """The float32 DT3 of :func:`stored_tensors` ``store="residual"``: its float16 ``dt3`` and
+    ``dt3_res`` → (N, h, w) float32, the same bits as :func:`build_tensors`' ``dt3``."""
+    d = np.ascontiguousarray(dt3_f16, np.float16).view(np.uint16)
+    r = np.ascontiguousarray(res)
+    if r.shape != d.shape or r.dtype not in (np.int16, np.int32):
+        raise ValueError(f"residual {r.dtype} {r.shape} for a DT3 of shape {d.shape}")
+    out = np.empty(d.shape, np.uint32)
+    _from_residual_kernel(d.reshape(-1), r.reshape(-1), _F16_TABLE_BITS, out.reshape(-1))
+    return out.view(np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _smooth_residual_kernel(d16, res, tbits, sc_bits, sc, out):
+    # smooth_orientation(dt3_from_residual(d16, res)) without the float32 DT3: each bin's plane
+    # is rebuilt once into a rolling scratch (sc_bits / sc: the same (5, m) memory as uint32
+    # and float32; slot j % 3 for plane j, slot 3 plane n-1, slot 4 plane 0 for the wrap-around),
+    # then smoothed with _smooth_kernel's expression (the same bits).
+    n, m = d16.shape
+    for slot, j in ((3, n - 1), (4, 0), (0, 0), (1, min(1, n - 1))):
+        for p in range(m):
+            sc_bits[slot, p] = np.uint32(np.int64(tbits[d16[j, p]]) + np.int64(res[j, p]))
+    for i in range(n):
+        if 1 <= i and i + 1 < n:  # planes i-1 and i are in place
+            s = (i + 1) % 3
+            for p in range(m):
+                sc_bits[s, p] = np.uint32(np.int64(tbits[d16[i + 1, p]]) + np.int64(res[i + 1, p]))
+        sa = 3 if i == 0 else (i - 1) % 3
+        sb = 4 if i == n - 1 else (i + 1) % 3
+        si = i % 3
+        ra, rb, ri, o = sc[sa], sc[sb], sc[si], out[i]
+        for p in range(m):
+            o[p] = np.float32(0.25) * (ra[p] + rb[p]) + np.float32(0.5) * ri[p]
+
+
+def smooth_from_residual(dt3_f16: np.ndarray, res: np.ndarray) -> np.ndarray:
+    """``smooth_orientation(dt3_from_residual(dt3_f16, res))``: the float32 smoothed DT3 that
+    ``store="float32"`` stores (same bits), in one pass without the float32 DT3 (refinement's
+    read; a 60×250×250 tensor: 4.5–5.3 ms CPU against 5.8–6.1 for the two steps)."""
+    d = np.ascontiguousarray(dt3_f16, np.float16).view(np.uint16)
+    r = np.ascontiguousarray(res)
+    if r.shape != d.shape or r.dtype not in (np.int16, np.int32):
+        raise ValueError(f"residual {r.dtype} {r.shape} for a DT3 of shape {d.shape}")
+    n = d.shape[0]
+    out = np.empty(d.shape, np.float32)
+    if out.size == 0:
+        return out
+    sc = np.empty((5, out[0].size), np.float32)
+    _smooth_residual_kernel(d.reshape(n, -1), r.reshape(n, -1), _F16_TABLE_BITS, sc.view(np.uint32), sc,
+                            out.reshape(n, -1))
+    return out
 
 
 def segment_tensors(segs_px: np.ndarray, box: tuple[int, int, int, int], *, n_bins: int = 60,
@@ -1126,3 +1410,337 @@ def sample_tensor(tensor: np.ndarray, origin: tuple[int, int], u: np.ndarray, v:
     out = np.empty(len(u))
     _sample_kernel(np.ascontiguousarray(tensor, np.float32), u, v, c, float(truncate_px), out)
     return out
+
+
+# ------------------------------------------------- lookups without IDT3 (selection, s6f)
+@numba.njit(cache=True, nogil=True)
+def _shift_costs_dt3_kernel(bits, table, ox, oy, segs, bins, trial, order, n_t, ishifts, x_major, slope,
+                            offsets, truncate, out):
+    # _shift_costs_int_kernel reading the float16 DT3 (bits, decoded by ``table``) instead of
+    # IDT3: each lookup IDT3[p] is formed as integral_images forms it — the float32 running
+    # sum along the bin's line from where the line enters the tensor up to p, in the same
+    # order — so the costs are the same bits as integrating the whole tensor first. Each line
+    # met is summed once (≤ max(h, w) pixels) and kept for the other segments on it, instead of
+    # integrating all N·h·w: cheaper when few templates × shifts are costed in a ROI (the
+    # selection without translation search).
+    n, h, w = bits.shape
+    K = ishifts.shape[0]
+    cost = np.zeros((n_t, K))
+    length = np.zeros((n_t, K))
+    # lines met so far: line_row[bin, base + pad] → row of ``pool`` holding the running sums
+    # (templates of one hypothesis share most lines: its views' edges, its two rotations)
+    big = max(h, w)
+    pad = big + 1
+    line_row = np.full((n, h + w + 2 * pad), -1, np.int64)
+    pool = np.empty((order.shape[0] * K, big), np.float32)
+    line_entry = np.empty(order.shape[0] * K, np.int64)
+    line_end = np.empty(order.shape[0] * K, np.int64)
+    n_rows = 0
+    for kk in range(order.shape[0]):
+        k = order[kk]
+        t = trial[k]
+        i = bins[k]
+        xm, s = x_major[i], slope[i]
+        if xm:
+            ma, na, mb = segs[k, 0] - ox, segs[k, 1] - oy, segs[k, 2] - ox
+            if mb < ma:
+                ma, na, mb = mb, segs[k, 3] - oy, ma
+            size_m, size_n = w, h
+        else:
+            ma, na, mb = segs[k, 1] - oy, segs[k, 0] - ox, segs[k, 3] - oy
+            if mb < ma:
+                ma, na, mb = mb, segs[k, 2] - ox, ma
+            size_m, size_n = h, w
+        m0u = int(math.floor(ma + 0.5))
+        n0u = int(math.floor(na + 0.5))
+        m1u = int(math.floor(mb + 0.5))
+        arc = math.sqrt(1.0 + s * s)
+        npix = m1u - m0u
+        for j in range(K):
+            dm, dn = (ishifts[j, 0], ishifts[j, 1]) if xm else (ishifts[j, 1], ishifts[j, 0])
+            length[t, j] += npix * arc
+            if npix <= 0:
+                continue
+            m0 = m0u + dm
+            m1 = m1u + dm
+            o0 = offsets[i, m0] if 0 <= m0 < size_m else _offset(s, m0)
+            base = n0u + dn - o0
+            lo = max(m0 + 1, 0)
+            hi = min(m1, size_m - 1)
+            while lo <= hi and not (0 <= base + offsets[i, lo] < size_n):
+                lo += 1
+            while hi >= lo and not (0 <= base + offsets[i, hi] < size_n):
+                hi -= 1
+            if hi < lo:
+                cost[t, j] += npix * truncate * arc
+                continue
+            r = line_row[i, base + pad]
+            if r < 0:  # first lookup on this line: where it enters the tensor (binary search:
+                # the in-tensor pixels of a line are one run of m, and lo - 1 … lo are in it)
+                r = line_row[i, base + pad] = n_rows
+                n_rows += 1
+                entry = lo
+                if lo - 1 >= 0 and 0 <= base + offsets[i, lo - 1] < size_n:
+                    a_, b_ = 0, lo - 1
+                    while a_ < b_:
+                        mid = (a_ + b_) // 2
+                        if 0 <= base + offsets[i, mid] < size_n:
+                            b_ = mid
+                        else:
+                            a_ = mid + 1
+                    entry = a_
+                line_entry[r] = entry
+                line_end[r] = entry - 1
+            if line_end[r] < hi:  # running sums filled only as far as a lookup needs them
+                m = line_end[r]
+                acc = pool[r, m] if m >= line_entry[r] else np.float32(0.0)
+                while m < hi:
+                    m += 1
+                    nn = base + offsets[i, m]
+                    acc = table[bits[i, nn, m] if xm else bits[i, m, nn]] + acc
+                    pool[r, m] = acc
+                line_end[r] = hi
+            top = pool[r, hi]
+            bot = 0.0
+            if lo - 1 >= line_entry[r]:
+                bot = pool[r, lo - 1]
+            cost[t, j] += (top - bot + (npix - (hi - lo + 1)) * truncate) * arc
+    for t in range(n_t):
+        for j in range(K):
+            out[t, j] = cost[t, j] / (length[t, j] * truncate) if length[t, j] > 0 else np.nan
+
+
+def shift_costs_dt3(tensors: DistanceTensors, segs_px: np.ndarray, starts: np.ndarray,
+                    shifts: np.ndarray, bins: np.ndarray | None = None) -> np.ndarray:
+    """:func:`shift_costs` of a :class:`DistanceTensors` holding the stored float16 ``dt3`` and no IDT3.
+
+    Same (T, K) result, the same bits as ``shift_costs`` on ``integral_images(dt3)``, but the
+    integral is formed along each looked-up line only (:func:`_shift_costs_dt3_kernel`):
+    O(templates · shifts · segments · ROI side) instead of O(N · h · w) for the whole IDT3.
+    Whole-pixel shifts and an integer origin only; otherwise (or a float32 ``dt3``) the IDT3
+    is integrated and :func:`shift_costs` answers.
+    """
+    dt3, origin, trunc = tensors.dt3, tensors.origin, tensors.truncate_px
+    segs = np.ascontiguousarray(segs_px, np.float64).reshape(-1, 4)
+    shifts = np.ascontiguousarray(shifts, np.float64).reshape(-1, 2)
+    if dt3.dtype != np.float16 or not np.array_equal(shifts, np.round(shifts)) \
+            or not (float(origin[0]).is_integer() and float(origin[1]).is_integer()):
+        return shift_costs((integral_images(dt3), origin, trunc), segs, starts, shifts, bins)
+    n, h, w = dt3.shape
+    if bins is None:
+        bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n)
+    x_major, slope, _ = _bin_geometry(n)
+    starts = np.asarray(starts, np.int64)
+    n_t = len(starts) - 1
+    trial = np.repeat(np.arange(n_t, dtype=np.int64), np.diff(starts))
+    bins = np.asarray(bins, np.int64)
+    order = np.lexsort((np.floor(np.minimum(segs[:, 1], segs[:, 3])), bins)).astype(np.int64)
+    out = np.empty((n_t, len(shifts)))
+    _shift_costs_dt3_kernel(np.ascontiguousarray(dt3).view(np.uint16), _F16_TABLE, float(origin[0]),
+                            float(origin[1]), segs, bins, trial, order, n_t, shifts.astype(np.int64),
+                            x_major, slope, _offsets_table(slope, max(h, w)), float(trunc), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _line8_shift4(win, ax_, ay_, bx_, by_):
+    # cv2.line(win, (ax_, ay_), (bx_, by_), 0, 1, cv2.LINE_8, shift=4) on a uint8 image, written
+    # out so that the raster of many short segments runs in one numba call (cv2.line per
+    # segment plus its Python loop was ~40 % of the selection's backward cost). The installed
+    # OpenCV (5.1) draws such a line as the integer line between the rounded end points
+    # ((p + 8) >> 4; checked on 100 k random segments): clipLine to the image, then
+    # LineIterator's 8-connected Bresenham walked left to right. tests/test_selection.py
+    # compares this with cv2.line on random and clipped segments.
+    h, w = win.shape
+    if w <= 0 or h <= 0:
+        return
+    x1, y1, x2, y2 = (ax_ + 8) >> 4, (ay_ + 8) >> 4, (bx_ + 8) >> 4, (by_ + 8) >> 4
+    if not (0 <= x1 < w and 0 <= x2 < w and 0 <= y1 < h and 0 <= y2 < h):
+        right, bottom = w - 1, h - 1  # clipLine
+        c1 = int(x1 < 0) + int(x1 > right) * 2 + int(y1 < 0) * 4 + int(y1 > bottom) * 8
+        c2 = int(x2 < 0) + int(x2 > right) * 2 + int(y2 < 0) * 4 + int(y2 > bottom) * 8
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1 & 12:
+                a = 0 if c1 < 8 else bottom
+                x1 += int(float(a - y1) * (x2 - x1) / (y2 - y1))
+                y1 = a
+                c1 = int(x1 < 0) + int(x1 > right) * 2
+            if c2 & 12:
+                a = 0 if c2 < 8 else bottom
+                x2 += int(float(a - y2) * (x2 - x1) / (y2 - y1))
+                y2 = a
+                c2 = int(x2 < 0) + int(x2 > right) * 2
+            if (c1 & c2) == 0 and (c1 | c2) != 0:
+                if c1:
+                    a = 0 if c1 == 1 else right
+                    y1 += int(float(a - x1) * (y2 - y1) / (x2 - x1))
+                    x1 = a
+                    c1 = 0
+                if c2:
+                    a = 0 if c2 == 1 else right
+                    y2 += int(float(a - x2) * (y2 - y1) / (x2 - x1))
+                    x2 = a
+                    c2 = 0
+        if (c1 | c2) != 0:
+            return
+    if x2 < x1:  # left to right
+        x1, y1, x2, y2 = x2, y2, x1, y1
+    dx, dy = x2 - x1, y2 - y1
+    sy = -1 if dy < 0 else 1
+    dy = abs(dy)
+    x, y = x1, y1
+    if dy > dx:  # y major
+        err = dy - 2 * dx
+        for _ in range(dy + 1):
+            win[y, x] = 0
+            if err < 0:
+                err += 2 * dy
+                x += 1
+            err -= 2 * dx
+            y += sy
+    else:
+        err = dx - 2 * dy
+        for _ in range(dx + 1):
+            win[y, x] = 0
+            if err < 0:
+                err += 2 * dx
+                y += sy
+            err -= 2 * dy
+            x += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _raster_bins_kernel(pts, first, wlo, whi, sb):
+    # raster_segments' per-bin loop: each bin's window, its segments drawn (_line8_shift4),
+    # then its zero pixels in row-major order (= _zero_pixels), windows one after the other.
+    n_g = first.shape[0] - 1
+    total = 0
+    for g in range(n_g):
+        total += max(whi[g, 0] - wlo[g, 0], 0) * max(whi[g, 1] - wlo[g, 1], 0)
+    ex = np.empty(total, np.int64)
+    ey = np.empty(total, np.int64)
+    lb = np.empty(total, np.int64)
+    c = 0
+    for g in range(n_g):
+        x0, y0, x1, y1 = wlo[g, 0], wlo[g, 1], whi[g, 0], whi[g, 1]
+        if x1 <= x0 or y1 <= y0:
+            continue
+        win = np.full((y1 - y0, x1 - x0), 255, np.uint8)
+        for k in range(first[g], first[g + 1]):
+            _line8_shift4(win, pts[k, 0] - 16 * x0, pts[k, 1] - 16 * y0, pts[k, 2] - 16 * x0,
+                          pts[k, 3] - 16 * y0)
+        for y in range(y1 - y0):
+            for x in range(x1 - x0):
+                if win[y, x] == 0:
+                    ex[c], ey[c], lb[c] = x + x0, y + y0, sb[first[g]]
+                    c += 1
+    return ex[:c], ey[:c], lb[:c]
+
+
+def raster_segments_fast(segs: np.ndarray, shape: tuple[int, int], n_bins: int, tile_px: int = 16):
+    """:func:`raster_segments` with the drawing in one numba call: the same arrays.
+
+    cv2.line's fixed-point raster is reproduced by :func:`_line8_shift4`; everything else is
+    :func:`raster_segments`' code (windows per bin, row-major pixel order, tiles).
+    """
+    h, w = shape
+    segs = np.asarray(segs, np.float32).reshape(-1, 4)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64),
+             np.zeros(0, np.int64), np.zeros((0, 4), np.int64))
+    if len(segs) == 0:
+        return empty
+    bins = direction_bin(np.arctan2(segs[:, 3] - segs[:, 1], segs[:, 2] - segs[:, 0]), n_bins)
+    pts = np.round(segs.astype(np.float64) * 16).astype(np.int64)  # cv2.line fixed point, shift 4
+    if np.abs(pts).max() >= 2 ** 31:  # cv2.line takes int32 points: leave it to the original
+        return raster_segments(segs, shape, n_bins, tile_px)
+    lo = np.maximum(np.floor(np.minimum(segs[:, :2], segs[:, 2:])).astype(np.int64) - 2, 0)
+    hi = np.minimum(np.ceil(np.maximum(segs[:, :2], segs[:, 2:])).astype(np.int64) + 3, [w, h])
+    order = np.argsort(bins, kind="stable")
+    sb = bins[order].astype(np.int64)
+    first = np.r_[0, np.nonzero(np.diff(sb))[0] + 1]
+    wlo = np.minimum.reduceat(lo[order], first)
+    whi = np.maximum.reduceat(hi[order], first)
+    ex, ey, lb = _raster_bins_kernel(np.ascontiguousarray(pts[order]), np.r_[first, len(order)].astype(np.int64),
+                                     np.ascontiguousarray(wlo, np.int64), np.ascontiguousarray(whi, np.int64), sb)
+    if len(ex) == 0:
+        return empty
+    tx, ty = ex // tile_px, ey // tile_px
+    key = (lb * ((h + tile_px - 1) // tile_px) + ty) * ((w + tile_px - 1) // tile_px) + tx
+    order = np.argsort(key, kind="stable")
+    key, ex, ey = key[order], ex[order], ey[order]
+    first = np.r_[0, np.nonzero(np.diff(key))[0] + 1]
+    start = np.r_[first, len(key)].astype(np.int64)
+    pbox = np.stack([np.minimum.reduceat(ex, first), np.minimum.reduceat(ey, first),
+                     np.maximum.reduceat(ex, first), np.maximum.reduceat(ey, first)], axis=1)
+    return (ex.astype(np.int64), ey.astype(np.int64), start, lb[order][first].astype(np.int64),
+            pbox.astype(np.int64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _direct_costs_bins_kernel(ex, ey, estart, ebin, ebox, bin_start, q, qbins, x_major, slope, w, h, n,
+                              truncate, d, costs, lengths):
+    # _direct_costs_kernel visiting the edge groups bin by bin in increasing orientation
+    # distance from the query pixel's bin (groups sorted by bin, ``bin_start``), and stopping
+    # at the first bin whose penalty alone reaches the best value so far: every bin after it
+    # costs at least as much. Only groups that cannot lower the minimum are skipped, so each
+    # pixel's value is the same minimum (the same bits); the original loop looked at every
+    # group for every pixel.
+    for k in range(q.shape[0]):
+        i = qbins[k]
+        xm, s = x_major[i], slope[i]
+        size_m, size_n = (w, h) if xm else (h, w)
+        m0, m1, base, arc = _segment_line(q[k, 0], q[k, 1], q[k, 2], q[k, 3], xm, s)
+        npix = m1 - m0
+        lengths[k] = npix * arc
+        acc = 0.0
+        for m in range(m0 + 1, m1 + 1):
+            nn = base + _offset(s, m)
+            if not (0 <= m < size_m and 0 <= nn < size_n):
+                acc += truncate
+                continue
+            x, y = (m, nn) if xm else (nn, m)
+            best = truncate
+            for c in range(n // 2 + 1):
+                pen = d * min(c, n - c)
+                if pen >= best:
+                    break
+                for side in range(2):
+                    if side == 1 and (c == 0 or 2 * c == n):
+                        break
+                    b = (i + c) % n if side == 0 else (i - c) % n
+                    for e in range(bin_start[b], bin_start[b + 1]):
+                        cc = abs(i - ebin[e])
+                        pe = d * min(cc, n - cc)
+                        gx = max(ebox[e, 0] - x, 0, x - ebox[e, 2])
+                        gy = max(ebox[e, 1] - y, 0, y - ebox[e, 3])
+                        if pe + math.sqrt(gx * gx + gy * gy) >= best:
+                            continue
+                        for p in range(estart[e], estart[e + 1]):
+                            dx = x - ex[p]
+                            dy = y - ey[p]
+                            v = pe + math.sqrt(dx * dx + dy * dy)
+                            if v < best:
+                                best = v
+            acc += best
+        costs[k] = acc * arc if npix > 0 else 0.0
+
+
+def segment_costs_direct_fast(edge_segs_px: np.ndarray, box: tuple[int, int, int, int], query_px: np.ndarray, *,
+                              n_bins: int = 60, truncate_px: float = 30.0,
+                              penalty_px_per_bin: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`segment_costs_direct` with the edge pixels from :func:`raster_segments_fast`: the same values."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty box {box}")
+    w, h = x1 - x0, y1 - y0
+    edge = np.asarray(edge_segs_px, np.float32).reshape(-1, 4) - np.float32([x0, y0, x0, y0])
+    ex, ey, start, ebin, pbox = raster_segments_fast(edge, (h, w), n_bins)
+    q = np.asarray(query_px, np.float64).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float64)
+    qbins = direction_bin(np.arctan2(q[:, 3] - q[:, 1], q[:, 2] - q[:, 0]), n_bins)
+    x_major, slope, _ = _bin_geometry(n_bins)
+    costs, lengths = np.empty(len(q)), np.empty(len(q))
+    # the groups come sorted by bin (raster_segments' tile key is bin-major)
+    bin_start = np.searchsorted(ebin, np.arange(n_bins + 1)).astype(np.int64)
+    _direct_costs_bins_kernel(ex, ey, start, ebin, pbox, bin_start, q, np.asarray(qbins, np.int64), x_major,
+                              slope, w, h, n_bins, float(truncate_px), float(penalty_px_per_bin), costs, lengths)
+    return costs, lengths

@@ -127,6 +127,8 @@ from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, Seg
 from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_tq, pose_to_row
 
+from .tensors import has_roi_array, roi_array
+
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
                       "converged", "accepted", "reason", "scores", "distance_m",
                       "elevation_deg", "fdcm_model_id", "coverage", "id_score", "fit"])
@@ -490,12 +492,12 @@ def _roi_tensor(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, key: str,
     if r is None:
         return None
     name = f"roi_{int(r.roi_id)}/{key}"
-    if name not in tensors:
+    if not has_roi_array(tensors, name):  # (dt3_smooth may be stored as a residual: tensors.roi_array)
         name = f"roi_{int(r.roi_id)}/dt3"
-    if name not in tensors:
+    if not has_roi_array(tensors, name):
         return None
     if name not in cache:
-        cache[name] = DistanceTensor(np.asarray(tensors[name]), x0=float(r.x0), y0=float(r.y0))
+        cache[name] = DistanceTensor(roi_array(tensors, name), x0=float(r.x0), y0=float(r.y0))
     return cache[name]
 
 

@@ -72,6 +72,20 @@ evidence for the FDCM choice). ``hyp_model_id`` names the model of the ``hyp_id`
 The best (lowest-cost) hypothesis per model is kept; the model with the lowest
 cost is the blob's choice (paper: "keep the one with the lowest distance").
 
+CPU (issue 10; every route below gives the same bits as the one it replaced — the selection
+tables of all 120 lab seed 303 and 150 demo frames are identical, ``assert_frame_equal``
+with ``check_exact``): without the translation search the ROI's IDT3 is not integrated —
+the FDCM lookups sum the stored float16 DT3 along the ~550 lines a hypothesis meets,
+in integral_images' order (:func:`fdcm_costs`, :func:`lampflow.chamfer.shift_costs_dt3`;
+integrating was 19 % of the stage); the backward cost rasterises the template in one numba
+call (:func:`lampflow.chamfer.segment_costs_direct_fast`: 5.7 → 0.6 ms per hypothesis at load 28,
+cv2.line reproduced exactly); the view turns, PnP poses and output quaternions are built in
+one scipy call each, the backward cost's hull from one LineString instead of a point per
+vertex; ``dropped_hypotheses`` is only read for ``borrow_starts: all``. Measured against the
+previous module in one process, frames interleaved, thread CPU time, shipped params
+(/tmp/s6f/ab.py, load 26–32 on 2 cores): lab seed 303 (120 frames) 35.8 → 19.1 ms per frame
+(0.53×), demo (150 frames) 25.0 → 12.8 ms (0.51×).
+
 Output ``selection`` (parquet), one row per (blob, model) with a kept hypothesis:
 
 ============== ====== ===================================================================
@@ -111,7 +125,7 @@ from scipy.spatial.transform import Rotation
 from lampflow import chamfer
 from lampflow.artifacts import ArrayTree
 from lampflow.templatedb import camera_dir_O, nearest_views, view_slice
-from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row
+from lampflow.transforms import POSE_COLUMNS, pose_from_row
 
 from .tensors import kept_hypotheses, project_template, roi_tensors
 
@@ -175,6 +189,30 @@ def turn_to_view(T_C_O: np.ndarray, view_dir_O: np.ndarray) -> np.ndarray:
     return T
 
 
+def turn_to_views(T_C_O: np.ndarray, view_dirs_O: np.ndarray) -> list[np.ndarray]:
+    """``turn_to_view(T_C_O, d)[:3, :3]`` for each row d of ``view_dirs_O``: the same bits, with
+    the line of sight computed once and the rotations built in one scipy call (one call per
+    view was ~0.3 ms, 7 % of the stage on the lab frames)."""
+    c = camera_dir_O(T_C_O)
+    D = np.asarray(view_dirs_O, float).reshape(-1, 3)
+    D = np.stack([d / np.linalg.norm(d) for d in D]) if len(D) else D
+    axes = np.cross(D, c)  # row by row the same values as np.cross(d, c)
+    R = T_C_O[:3, :3]
+    out: list = [None] * len(D)
+    vecs, where = [], []
+    for k, (d, axis) in enumerate(zip(D, axes)):
+        s, cos = np.linalg.norm(axis), float(np.clip(d @ c, -1, 1))
+        if s < 1e-12:
+            out[k] = R @ np.eye(3)
+        else:
+            vecs.append(axis / s * np.arctan2(s, cos))
+            where.append(k)
+    if vecs:
+        for k, Q in zip(where, Rotation.from_rotvec(np.stack(vecs)).as_matrix()):
+            out[k] = R @ Q
+    return out
+
+
 def shifted_pose(T_C_O: np.ndarray, du: float, dv: float, camera) -> np.ndarray:
     """The pose moved parallel to the image plane so that its origin's image moves by (du, dv) px."""
     T = np.array(T_C_O, float, copy=True)
@@ -224,7 +262,11 @@ def backward_cost(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, region_
     segs_px = np.asarray(segs_px, np.float64).reshape(-1, 4)
     if len(img) == 0 or len(segs_px) == 0:
         return 0.0
-    hull = shapely.MultiPoint(segs_px.reshape(-1, 2)).convex_hull.buffer(float(region_px))
+    # the convex hull of a LineString through the end points is the points' hull (GEOS reads the
+    # coordinates; one geometry instead of one per point, 5x faster); quad_segs 16 is
+    # BaseGeometry.buffer's default, which the stage used (shapely.buffer's is 8)
+    hull = shapely.buffer(shapely.convex_hull(shapely.linestrings(segs_px.reshape(-1, 2))), float(region_px),
+                          quad_segs=16)
     mid = 0.5 * (img[:, :2] + img[:, 2:])
     near = shapely.contains_xy(hull, mid[:, 0], mid[:, 1])
     if not near.any():
@@ -239,7 +281,7 @@ def backward_cost(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, region_
     if chamfer._dist_mask(dt_mask) == cv2.DIST_MASK_PRECISE:
         # exact Euclidean DT: evaluated at the image segments' pixels only (same values
         # as the template's tensors up to float rounding, measured ≤ 4e-6 of the cost)
-        costs, lengths = chamfer.segment_costs_direct(segs_px, box, img, **opts)
+        costs, lengths = chamfer.segment_costs_direct_fast(segs_px, box, img, **opts)  # = segment_costs_direct
     else:
         T = chamfer.segment_tensors(segs_px, box, dt_mask=dt_mask, **opts)
         costs, lengths = chamfer.segment_costs(T, img)
@@ -271,7 +313,7 @@ def project_camera_points(camera, pts_C: np.ndarray) -> np.ndarray:
     xd = x * radial + k[2] * a1 + k[3] * a2
     yd = y * radial + k[2] * a3 + k[3] * a1
     K = camera.K
-    return np.c_[xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]]
+    return np.stack([xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]], axis=1)  # np.c_ was 10 % of this
 
 
 def project_templates(camera, poses: list, segments_O: list) -> list[np.ndarray]:
@@ -316,6 +358,43 @@ def project_templates(camera, poses: list, segments_O: list) -> list[np.ndarray]
     return out
 
 
+def roi_dt3(tensors: ArrayTree, roi_id: int) -> chamfer.DistanceTensors:
+    """The ROI's :class:`lampflow.chamfer.DistanceTensors` as stored: float16 ``dt3``, IDT3 not integrated
+    (:func:`fdcm_costs` integrates it when a search needs it), no smoothed DT3. An artifact that
+    holds ``idt3`` or a float32 ``dt3`` goes through :func:`lampflow.stages.tensors.roi_tensors`."""
+    g = f"roi_{int(roi_id)}"
+    stored = np.asarray(tensors[f"{g}/dt3"])
+    if f"{g}/idt3" in tensors or stored.dtype != np.float16:
+        return roi_tensors(tensors, roi_id, smooth=False, dt3=False)
+    a = tensors.attrs.get(g, {})
+    return chamfer.DistanceTensors(
+        dt3=stored, idt3=None, dt3_smooth=None, origin=tuple(int(v) for v in a["origin"]),
+        truncate_px=float(a["truncate_px"]), penalty_px_per_bin=float(a["penalty_px_per_bin"]),
+        segments=(np.asarray(tensors[f"{g}/segments"], np.float32).reshape(-1, 4)
+                  if f"{g}/segments" in tensors else np.zeros((0, 4), np.float32)))
+
+
+def fdcm_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, starts: np.ndarray,
+               shifts: np.ndarray) -> np.ndarray:
+    """(T, K) FDCM costs of the templates ``starts[t]:starts[t+1]`` of ``segs_px`` at each shift.
+
+    From IDT3 (:func:`lampflow.chamfer.shift_costs`) when the ROI has it, or when the lookups
+    would walk more pixels than integrating it (``shifts`` × segments × ROI side > N·h·w: a
+    translation search) — it is then integrated once and kept on ``tensors``. Otherwise from
+    the stored float16 DT3 along the looked-up lines only (:func:`lampflow.chamfer.shift_costs_dt3`,
+    the same bits). Measured on the lab seed 303 frames without search (cProfile, /tmp/s6f/prof.py):
+    the integral was 19 % of the stage (~2 ROIs of 60 × ~220 × 180 px per frame, 6.8 ms each with
+    its fresh 9 MB output); the lookups meet ~550 distinct lines per hypothesis (~1300 segments).
+    """
+    if tensors.idt3 is None:
+        n, h, w = tensors.dt3.shape
+        if len(shifts) * len(segs_px) * max(h, w) > n * h * w:
+            tensors.idt3 = chamfer.integral_images(tensors.dt3)
+        else:
+            return chamfer.shift_costs_dt3(tensors, segs_px, starts, shifts)
+    return chamfer.shift_costs(tensors, segs_px, starts, shifts)
+
+
 def template_costs(tensors: chamfer.DistanceTensors, segs_px: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """FDCM cost ∈ [0, 1] of a projected template (S, 4) px at each image shift (K, 2) px."""
     K, S = len(shifts), len(segs_px)
@@ -342,9 +421,11 @@ def corner_displacement(camera, T_pnp: np.ndarray, poses: list, corners_O: np.nd
     """
     c = np.asarray(corners_O, float).reshape(-1, 3)
     r = c if ref_corners_O is None else np.asarray(ref_corners_O, float).reshape(-1, 3)
-    c0 = project_camera_points(camera, r @ T_pnp[:3, :3].T + T_pnp[:3, 3])            # (4, 2)
     R = np.stack([T[:3, :3] for T in poses]); t = np.stack([T[:3, 3] for T in poses])
-    ct = project_camera_points(camera, (c[None] @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3))
+    # both point sets in one projection call (per point the same values)
+    pts = (c[None] @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3)
+    both = project_camera_points(camera, np.concatenate([r @ T_pnp[:3, :3].T + T_pnp[:3, 3], pts]))
+    c0, ct = both[:len(r)], both[len(r):]                                               # (4, 2), (P·4, 2)
     off = ct.reshape(len(poses), -1, 2) - c0[None]                                     # (P, 4, 2)
     d = off[:, None, :, :] + shifts[None, :, None, :]                                  # (P, K, 4, 2)
     return np.sqrt((d * d).sum(axis=3)).mean(axis=2)
@@ -378,7 +459,7 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
     dirs = np.asarray(db_model["view_dir_O"], float)
     view_segs = view_segments if view_segments is not None else {}
     # the line of sight does not change with the depth scale: turn once per view
-    turned = {int(v): turn_to_view(T_C_O, dirs[v])[:3, :3] for v in views}
+    turned = dict(zip((int(v) for v in views), turn_to_views(T_C_O, dirs[views])))
     trials = []
     for f in depth_scales:
         Tf = np.array(T_C_O, float, copy=True)
@@ -401,8 +482,8 @@ def evaluate_hypothesis(camera, T_C_O: np.ndarray, db_model: ArrayTree, tensors:
                      for sg, (*_, T) in zip(projected, trials)]
     starts = np.concatenate([[0], np.cumsum([len(sg) for sg in projected])]).astype(np.int64)
     allsegs = np.concatenate(projected) if starts[-1] else np.zeros((0, 4))
-    # every trial × shift in one numba call (chamfer.shift_costs)
-    cost = chamfer.shift_costs(tensors, allsegs, starts, shifts)
+    # every trial × shift in one numba call (chamfer.shift_costs / shift_costs_dt3)
+    cost = fdcm_costs(tensors, allsegs, starts, shifts)
     found, n_eval = [], len(trials) * len(shifts)
     finite = np.isfinite(cost)
     pen = cost
@@ -523,6 +604,16 @@ def borrow_starts(best: dict, p: dict, camera, templates: ArrayTree, subtrees: d
                                        n_evaluated=prev + res["n_evaluated"], fallback=not twins)
 
 
+def pose_rows_of(poses: list) -> list[dict]:
+    """``[pose_to_row(T) for T in poses]`` with the quaternions from one scipy call (the same bits)."""
+    if not poses:
+        return []
+    Ts = np.stack(poses)
+    q = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()
+    q = np.where(q[:, 3:4] < 0, -q, q)  # qw >= 0, as pose_to_tq
+    return [dict(zip(POSE_COLUMNS, row)) for row in np.c_[Ts[:, :3, 3], q].tolist()]
+
+
 class _Row(dict):
     """A hypothesis row: attribute access and ``_asdict`` like the namedtuple it replaces."""
     __getattr__ = dict.__getitem__
@@ -587,12 +678,22 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
     cache: dict[int, chamfer.DistanceTensors] = {}
     view_segments: dict[str, dict] = {}  # model → {view: segments}, read once per frame
     best: dict[tuple[int, str], dict] = {}
-    kept = kept_hypotheses(candidates)
-    # plain rows (itertuples builds a namedtuple class per call: ms per frame)
-    kept_rows = [dict(zip(("blob_id", "model_id", "hyp_id", *POSE_COLUMNS), vals)) for vals in
-                 zip(*(kept[c].tolist() for c in ("blob_id", "model_id", "hyp_id", *POSE_COLUMNS)))]
+    # the rows of kept_hypotheses(candidates) as plain dicts, columns read once as arrays
+    # (itertuples builds a namedtuple class per call, DataFrame row selection ~2 ms per frame)
+    kcols = ("blob_id", "model_id", "hyp_id", *POSE_COLUMNS)
+    kept_rows: list[dict] = []
+    if candidates is not None and len(candidates):
+        km = candidates["kept"].to_numpy(bool) & (candidates["model_id"].astype(str).to_numpy() != "")
+        kept_rows = [dict(zip(kcols, vals))
+                     for vals in zip(*(candidates[c].to_numpy()[km].tolist() for c in kcols))]
+    # their PnP poses in one scipy call (the same bits as pose_from_row row by row)
+    tq = np.array([[r[c] for c in POSE_COLUMNS] for r in kept_rows], float).reshape(-1, 7)
+    kept_T = np.tile(np.eye(4), (len(tq), 1, 1))   # = poses_from_table, without a DataFrame
+    if len(tq):
+        kept_T[:, :3, :3] = Rotation.from_quat(tq[:, 3:7]).as_matrix()
+        kept_T[:, :3, 3] = tq[:, :3]
     subtrees: dict[str, ArrayTree] = {}
-    for row in kept_rows:
+    for row, T_row in zip(kept_rows, kept_T):
         row = _Row(row)
         key, hyp = (int(row.blob_id), str(row.model_id)), int(row.hyp_id)
         entry = best.setdefault(key, {"cost": np.nan, "hyp_id": hyp, "reason": "", "n_evaluated": 0})
@@ -602,10 +703,10 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
             continue
         rid = hyp_roi[hyp]
         if rid not in cache:
-            cache[rid] = roi_tensors(tensors, rid, smooth=False, dt3=False)  # IDT3 is all it reads
+            cache[rid] = roi_dt3(tensors, rid)  # the stored DT3; IDT3 only if a search needs it (fdcm_costs)
         if row.model_id not in subtrees:
             subtrees[row.model_id] = templates.subtree(f"models/{row.model_id}")
-        res = evaluate_hypothesis(camera, pose_from_row(row._asdict()), subtrees[row.model_id],
+        res = evaluate_hypothesis(camera, T_row, subtrees[row.model_id],
                                   cache[rid], int(p["view_neighbours"]), shifts, depth_scales,
                                   float(p["emitter_interior_px"]),
                                   view_segments.setdefault(str(row.model_id), {}),
@@ -623,9 +724,10 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
     if p["borrow_starts"] != "none":
         borrow_starts(best, p, camera, templates, subtrees, view_segments, cache, hyp_roi,
                       {int(r["hyp_id"]): r for r in kept_rows}, shifts, depth_scales, two_way,
-                      dropped_hypotheses(candidates))
+                      dropped_hypotheses(candidates) if p["borrow_starts"] == "all" else {})  # only "all" reads it
     rows = []
     nan_pose = {c: float("nan") for c in POSE_COLUMNS}
+    pose_rows = iter(pose_rows_of([e["T"] for e in best.values() if "T" in e]))
     for (blob, model), e in best.items():
         rows.append({"blob_id": blob, "model_id": model, "hyp_id": e["hyp_id"],
                      "view_id": e.get("view_id", -1), "pose_source": e.get("pose_source", ""),
@@ -633,7 +735,7 @@ def select_models(camera, candidates: pd.DataFrame, templates: ArrayTree, rois: 
                      "cost": e["cost"], "fdcm_cost": e.get("fdcm_cost", np.nan),
                      "backward_cost": e.get("backward_cost", np.nan),
                      "du_px": e.get("du_px", np.nan), "dv_px": e.get("dv_px", np.nan),
-                     **(pose_to_row(e["T"]) if "T" in e else nan_pose),
+                     **(next(pose_rows) if "T" in e else nan_pose),
                      "n_evaluated": e["n_evaluated"], "reason": e["reason"],
                      "hyp_model_id": e.get("hyp_model_id", model), "_fallback": bool(e.get("fallback", False))})
     # sort (blob, cost with NaN last, model), stable, then rank within the blob — in

@@ -54,16 +54,34 @@ blob_ids        str    JSON list of the candidate blob ids it serves
 hyp_ids         str    JSON list of the kept hypothesis ids it serves (extra column)
 n_segments      int    LSD segments found in the ROI
 edge_ms …       float  sub-step times (ms): edge, dist, rec, integ, smth, total — Table 3;
-                       ``integ_ms`` is 0 (IDT3 is integrated by the reader, below) and
-                       ``smth_ms`` is the pass that smooths and converts for storage
+                       ``integ_ms`` is 0 (IDT3 is integrated by the reader, below),
+                       ``rec_ms`` includes the smoothing and conversion for storage (one
+                       fused pass, :func:`lampflow.chamfer.stored_tensors`), ``smth_ms`` 0
 bytes_*         int    bytes of dt3, idt3, dt3_smooth as float32 tensors in memory — Table 4
 =============== ====== ====================================================================
 
 ``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) **float16** px (DT3 ≤ ``truncate_px``
 = 30: float16 keeps it within 2^-11 relative, ≤ 0.008 px at 16–30 px, ≤ 0.0005 px below
-1 px), ``roi_{i}/dt3_smooth`` (N,h,w) float32 px (``store_smooth: float16`` stores it
-float16 too), ``roi_{i}/segments`` (S,4) float32 — the ROI's LSD segments (x0,y0,x1,y1) in
-frame px (the selection's image → template term). IDT3 is **not stored**: it is the
+1 px); by ``store_smooth``: ``residual`` (default) ``roi_{i}/dt3_res`` (N,h,w) int16 — the
+float32 DT3's bits minus those of its float16 (|·| ≤ 4096; int32 in the rare case one does
+not fit, e.g. float16 subnormals at a penalty < 6e-5 px/bin), from which :func:`roi_array`
+rebuilds refinement's float32 smoothed DT3 bit for bit; ``float32``
+``roi_{i}/dt3_smooth`` (N,h,w) float32 px, the same values stored; ``float16`` that
+float16. ``roi_{i}/segments`` (S,4) float32 — the ROI's LSD segments (x0,y0,x1,y1) in
+frame px (the selection's image → template term).
+Why the residual: the smoothed DT3 is 4 of the 6 bytes per element of the float32 layout
+and its noisy low mantissa bits compress worst, while the residual is zero wherever DT3 is
+a float16 (0, 30, integers, half-integers: ~50 % of the elements) and compresses 2× better
+than float16 DT3 itself. Measured against the float32 layout and the earlier code
+(/tmp/s6d/ab.py: both alternating per frame in one process, cache.write_zarr zstd-1 with
+1 thread, lazy reads as the engine's; CPU ms per frame, load 21–29 on the 2 cores), lab
+s303 30 frames / demo 30 frames: on disk 2.75 → 1.36 / 2.14 → 1.03 MB; compute 33.1 →
+23.2 / 30.1 → 18.7 (with the fused pass and the array-based planning below); write 42.4 →
+27.9 / 33.5 → 22.7; stage compute + write 75.5 → 51.1 / 63.6 → 41.4 (0.68× / 0.65×);
+with selection's and refinement's reads of the artifact 108.5 → 98.3 / 86.2 → 73.3 (0.91× /
+0.85×) — refinement's read costs ~5.5 ms more (rebuilding its smoothed DT3, 5.6 ms/frame on
+lab, /tmp/s6d/rd.py). Selection's IDT3 and refinement's DistanceTensor values were identical
+bit for bit on every frame. IDT3 is **not stored**: it is the
 directional integral of DT3, recomputed by :func:`roi_tensors` from the stored DT3 in a
 few ms per ROI (:func:`lampflow.chamfer.integral_images` reads the float16 directly;
 IDT3 of bin i at a pixel integrates along bin i's rasterized line up to and including
@@ -75,7 +93,8 @@ Readers that index the arrays directly (refinement: ``dt3_smooth``) get px as be
 float16 DT3 differ from float32 ones by ≤ 7e-6 ([0, 1] units) on the demo frames, with
 the same chosen model, view, shift and depth for every blob. Refinement (D2CO) is
 sensitive to any change of its tensor (±1e-5 px of noise moved non-converged poses by
-up to 6 cm on the demo frames), which is why its ``dt3_smooth`` stays float32 by default.
+up to 6 cm on the demo frames), which is why its smoothed DT3 stays exact float32 by
+default (stored as the residual, read through :func:`roi_array`).
 attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
 ``origin`` [x0,y0], ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``; root attrs:
 ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``dt_mask``, ``orientation`` (the convention,
@@ -84,7 +103,6 @@ in words), ``dropped`` ({hyp_id: reason}).
 from __future__ import annotations
 
 import json
-import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -95,7 +113,7 @@ import pandas as pd
 from lampflow import chamfer
 from lampflow.artifacts import ArrayTree, to_jsonable
 from lampflow.templatedb import nearest_views, view_slice
-from lampflow.transforms import POSE_COLUMNS, pose_from_row
+from lampflow.transforms import POSE_COLUMNS, pose_from_tq
 
 DEFAULT_PARAMS: dict[str, Any] = {
     "n_bins": 60,
@@ -107,7 +125,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "view_neighbours": 4,
     "merge_rois": "auto",
     "parallel_rois": 2,
-    "store_smooth": "float32",
+    "store_smooth": "residual",  # refinement's dt3_smooth rebuilt exactly by roi_array: module docstring
 }
 
 ROI_COLUMNS = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments",
@@ -119,6 +137,9 @@ ROI_COLUMNS = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segme
 #: reader's ``np.asarray(a, np.float32)`` gets px as before). Measured on the demo frames:
 #: chosen models and poses unchanged (stages/selection.py, /tmp/h2 notes), 4× fewer bytes.
 STORE_DTYPE = np.float16  # what chamfer.float16_tensors writes
+
+#: values of ``store_smooth`` (module docstring)
+STORE_SMOOTH = ("float32", "float16", "residual")
 
 ORIENTATION = ("index i = floor(theta*N/pi) of the edge DIRECTION angle theta in [0, pi), "
                "image frame (x right, y down); normals: theta = phi - pi/2")
@@ -155,21 +176,45 @@ def hypothesis_boxes(camera, candidates: pd.DataFrame, templates: ArrayTree,
 
     Returns ``(boxes {hyp_id: box (unclipped, floats)}, dropped {hyp_id: reason})``.
     """
+    kept = kept_hypotheses(candidates)
+    if len(kept) == 0:
+        return {}, {}
+    return _boxes(camera, kept["hyp_id"].to_numpy(np.int64), kept["model_id"].astype(str).to_numpy(),
+                  kept[list(POSE_COLUMNS)].to_numpy(np.float64), templates, view_neighbours)
+
+
+def _kept_columns(candidates: pd.DataFrame | None) -> tuple[np.ndarray, ...] | None:
+    """hyp_id, blob_id, model_id (str) and pose columns (float64) of the kept hypotheses
+    (:func:`kept_hypotheses`) as arrays, None if there are none."""
+    if candidates is None or len(candidates) == 0:
+        return None
+    mid = candidates["model_id"].astype(str).to_numpy()
+    m = candidates["kept"].to_numpy(bool) & (mid != "")
+    if not m.any():
+        return None
+    return (candidates["hyp_id"].to_numpy(np.int64)[m], candidates["blob_id"].to_numpy(np.int64)[m], mid[m],
+            candidates[list(POSE_COLUMNS)].to_numpy(np.float64)[m])
+
+
+def _boxes(camera, hyps, mids, tq, templates: ArrayTree, view_neighbours: int):
+    """:func:`hypothesis_boxes` of hypotheses given as arrays (hyp ids, model ids, pose rows).
+
+    Plain arrays, not pandas rows: the DataFrame takes, itertuples/_asdict and a template-DB
+    subtree per row cost more than the projections (cProfile of 30 lab s303 frames, with the
+    profiler's overhead: plan_rois 14.8 → 9.8 ms per frame; same boxes)."""
     boxes, dropped = {}, {}
     models = set(templates.attrs.get("", {}).get("models", []))
     W, H = camera.width, camera.height
-    kept = kept_hypotheses(candidates)
-    if len(kept) == 0:
-        return boxes, dropped
-    # only the columns used: itertuples over the whole candidates table (object columns)
-    # cost ~half of the planning time
-    for row in kept[["hyp_id", "model_id", *POSE_COLUMNS]].itertuples(index=False):
-        hyp = int(row.hyp_id)
-        if row.model_id not in models:
+    db: dict[str, ArrayTree] = {}
+    for k in range(len(hyps)):
+        hyp, mid = int(hyps[k]), str(mids[k])
+        if mid not in models:
             dropped[hyp] = "unknown_model"
             continue
-        T = pose_from_row(row._asdict())
-        db_model = templates.subtree(f"models/{row.model_id}")
+        T = pose_from_tq(tq[k])  # pose_from_row of the same floats
+        if mid not in db:
+            db[mid] = templates.subtree(f"models/{mid}")
+        db_model = db[mid]
         views, _ = nearest_views(db_model, T, k=view_neighbours)
         segs = [np.asarray(view_slice(db_model, int(v), "segments"), np.float64).reshape(-1, 6) for v in views]
         uv = project_template(camera, T, np.concatenate(segs) if segs else np.zeros((0, 6)))  # one call
@@ -242,23 +287,22 @@ def merge_boxes(rois: list[dict], mode: str = "auto") -> list[dict]:
 def plan_rois(camera, candidates: pd.DataFrame, templates: ArrayTree, params: dict) -> tuple[list[dict], dict]:
     """ROIs of a frame: per blob the union of its hypotheses' boxes + margin, clipped, merged."""
     p = {**DEFAULT_PARAMS, **(params or {})}
-    if candidates is not None and len(candidates):  # the columns used (pandas row ops on the
-        # whole table cost more than the projections)
-        candidates = candidates[["kept", "model_id", "hyp_id", "blob_id", *POSE_COLUMNS]]
-    kept = kept_hypotheses(candidates)
-    boxes, dropped = hypothesis_boxes(camera, kept, templates, int(p["view_neighbours"]))
+    kept = _kept_columns(candidates)  # the columns used, as arrays (pandas row ops on the
+    # whole table cost more than the projections)
+    if kept is None:
+        return [], {}
+    hyps, blobs, mids, tq = kept
+    boxes, dropped = _boxes(camera, hyps, mids, tq, templates, int(p["view_neighbours"]))
     margin = int(p["roi_margin_px"])
     W, H = camera.width, camera.height
     per_blob: dict[int, dict] = {}
-    for row in (kept[["hyp_id", "blob_id"]] if len(kept) else kept).itertuples(index=False):
-        hyp = int(row.hyp_id)
+    for hyp, blob in zip(hyps.tolist(), blobs.tolist()):
         if hyp not in boxes:
             continue
         x0, y0, x1, y1 = boxes[hyp]
         b = (int(np.floor(x0)) - margin, int(np.floor(y0)) - margin,
              int(np.ceil(x1)) + 1 + margin, int(np.ceil(y1)) + 1 + margin)
         b = (max(_snap(b[0]), 0), max(_snap(b[1]), 0), min(b[2], W), min(b[3], H))
-        blob = int(row.blob_id)
         if blob in per_blob:
             r = per_blob[blob]
             r["box"] = _union(r["box"], b)
@@ -278,20 +322,13 @@ def tensor_options(params: dict) -> dict:
 
 
 def _stored_tensors(frame: np.ndarray, box, opts: dict, smooth_dtype: str = "float16") -> chamfer.DistanceTensors:
-    """The arrays the stage stores: DT3 and smoothed DT3 as float16, no IDT3.
-
-    :func:`lampflow.chamfer.build_tensors` up to DT3, then one pass that writes the float16
-    DT3 and the float16 smoothed DT3 (:func:`lampflow.chamfer.float16_tensors`, the same
-    bits as smoothing in float32 and casting); that pass is the ``smth`` time.
+    """The arrays the stage stores: DT3 as float16, no IDT3, and per ``smooth_dtype`` (the
+    ``store_smooth`` param) the smoothed DT3 as float32 / float16, or (``residual``) instead
+    of it the int16 residual ``dt3_res`` that gives back the float32 DT3 exactly
+    (:func:`lampflow.chamfer.stored_tensors`: the same bits as :func:`lampflow.chamfer.build_tensors`
+    then casting, computed in one fused pass; its ``rec`` time includes the conversion).
     """
-    T = chamfer.build_tensors(frame, box, **opts, smooth=False, integral=False)
-    t, c = time.perf_counter(), time.thread_time()
-    T.dt3, T.dt3_smooth = chamfer.float16_tensors(T.dt3, smooth_float32=smooth_dtype == "float32")
-    T.timings_ms["smth"] = 1e3 * (time.perf_counter() - t)
-    T.cpu_ms["smth"] = 1e3 * (time.thread_time() - c)
-    T.timings_ms["total"] += T.timings_ms["smth"]
-    T.cpu_ms["total"] += T.cpu_ms["smth"]
-    return T
+    return chamfer.stored_tensors(frame, box, **opts, store=smooth_dtype)
 
 
 def build_roi_tensors(frame: np.ndarray, boxes: list[tuple], params: dict,
@@ -299,12 +336,12 @@ def build_roi_tensors(frame: np.ndarray, boxes: list[tuple], params: dict,
     """:func:`lampflow.chamfer.build_tensors` of each box, in a thread pool of ``workers``.
 
     ``stored=True``: what the stage stores instead (:func:`_stored_tensors`: float16 DT3 and
-    smoothed DT3, ``idt3`` None — :func:`roi_tensors` integrates the stored DT3).
+    the smoothed DT3 or its residual, ``idt3`` None — :func:`roi_tensors` integrates the stored DT3).
     """
     opts = tensor_options(params)
     sd = str((params or {}).get("store_smooth", DEFAULT_PARAMS["store_smooth"]))
-    if sd not in ("float16", "float32"):
-        raise ValueError(f"store_smooth must be float16 or float32, not {sd!r}")
+    if sd not in STORE_SMOOTH:
+        raise ValueError(f"store_smooth must be one of {STORE_SMOOTH}, not {sd!r}")
     one = ((lambda b: _stored_tensors(frame, b, opts, sd)) if stored
            else (lambda b: chamfer.build_tensors(frame, b, **opts)))
     if workers <= 1 or len(boxes) <= 1:
@@ -326,7 +363,8 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     params : ``n_bins``, ``truncate_px`` (px), ``penalty_px_per_bin`` (px per bin),
         ``dt_mask``, ``min_segment_px`` (px), ``roi_margin_px`` (px),
         ``view_neighbours`` (views), ``merge_rois`` (auto|never|always),
-        ``parallel_rois`` (threads), ``store_smooth`` (float32|float16: stored dt3_smooth).
+        ``parallel_rois`` (threads), ``store_smooth`` (residual|float32|float16: how refinement's
+        smoothed DT3 is stored).
 
     Returns
     -------
@@ -344,27 +382,32 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
                                   "penalty_px_per_bin": float(p["penalty_px_per_bin"]),
                                   "dt_mask": p["dt_mask"], "orientation": ORIENTATION,
                                   "dropped": {str(k): v for k, v in sorted(dropped.items())}})
-    rows = []
+    cols: dict[str, list] = {c: [] for c in ROI_COLUMNS}
     for i, (roi, T) in enumerate(zip(rois, results)):
         g = f"roi_{i}"
         tree[f"{g}/dt3"] = T.dt3            # float16 (STORE_DTYPE)
-        tree[f"{g}/dt3_smooth"] = T.dt3_smooth
+        if T.dt3_smooth is not None:
+            tree[f"{g}/dt3_smooth"] = T.dt3_smooth
+        if T.dt3_res is not None:         # store_smooth: residual — roi_array derives dt3_smooth
+            tree[f"{g}/dt3_res"] = T.dt3_res
         tree[f"{g}/segments"] = np.asarray(T.segments, np.float32).reshape(-1, 4)
         tree.attrs[g] = to_jsonable({"box": list(T.box), "origin": list(T.origin), "n_bins": T.n_bins,
                                      "truncate_px": T.truncate_px,
                                      "penalty_px_per_bin": T.penalty_px_per_bin})
         x0, y0, x1, y1 = T.box
         tm = T.timings_ms
-        nb = {k: int(T.dt3.size) * 4 for k in ("dt3", "idt3", "smooth")}  # float32 in memory (Table 4)
-        rows.append({"roi_id": i, "x0": x0, "y0": y0, "x1": x1, "y1": y1,
-                     "blob_ids": json.dumps(roi["blob_ids"]), "hyp_ids": json.dumps(roi["hyp_ids"]),
-                     "n_segments": int(len(T.segments)),
-                     **{f"{k}_ms": float(tm[k]) for k in ("edge", "dist", "rec", "integ", "smth", "total")},
-                     "bytes_dt3": nb["dt3"], "bytes_idt3": nb["idt3"], "bytes_smooth": nb["smooth"]})
-    df = pd.DataFrame(rows, columns=ROI_COLUMNS)
-    ints = ["roi_id", "x0", "y0", "x1", "y1", "n_segments", "bytes_dt3", "bytes_idt3", "bytes_smooth"]
-    df = df.astype({**{c: "int64" for c in ints}, **{c: "float64" for c in ROI_COLUMNS if c.endswith("_ms")},
-                    "blob_ids": "str", "hyp_ids": "str"})
+        nb = int(T.dt3.size) * 4  # float32 in memory (Table 4)
+        for c, v in (("roi_id", i), ("x0", x0), ("y0", y0), ("x1", x1), ("y1", y1),
+                     ("blob_ids", json.dumps(roi["blob_ids"])), ("hyp_ids", json.dumps(roi["hyp_ids"])),
+                     ("n_segments", int(len(T.segments))),
+                     *((f"{k}_ms", float(tm[k])) for k in ("edge", "dist", "rec", "integ", "smth", "total")),
+                     ("bytes_dt3", nb), ("bytes_idt3", nb), ("bytes_smooth", nb)):
+            cols[c].append(v)
+    # typed columns directly: the DataFrame of row dicts and its astype cost ~4 ms per frame
+    # (cProfile of 30 lab frames), more than a small ROI's tensors
+    df = pd.DataFrame({c: (pd.Series(v, dtype="str") if c in ("blob_ids", "hyp_ids")
+                           else np.array(v, np.float64 if c.endswith("_ms") else np.int64))
+                       for c, v in cols.items()})
     return {"rois": df, "tensors": tree}
 
 
@@ -383,9 +426,32 @@ def roi_tensors(tensors: ArrayTree, roi_id: int, smooth: bool = True, dt3: bool 
             else chamfer.integral_images(stored))
     return chamfer.DistanceTensors(
         dt3=np.ascontiguousarray(stored, dtype=np.float32) if dt3 else None, idt3=idt3,
-        dt3_smooth=(np.asarray(tensors[f"{g}/dt3_smooth"], np.float32)
-                    if smooth and f"{g}/dt3_smooth" in tensors else None),
+        dt3_smooth=roi_array(tensors, f"{g}/dt3_smooth") if smooth else None,
         origin=tuple(int(v) for v in a["origin"]), truncate_px=float(a["truncate_px"]),
         penalty_px_per_bin=float(a["penalty_px_per_bin"]),
         segments=(np.asarray(tensors[f"{g}/segments"], np.float32).reshape(-1, 4)
                   if f"{g}/segments" in tensors else np.zeros((0, 4), np.float32)))
+
+
+def roi_array(tensors: ArrayTree, name: str) -> np.ndarray | None:
+    """Array ``name`` (``roi_{i}/dt3``, ``roi_{i}/dt3_smooth``, …) of a tensors artifact as
+    float32, None if it has none. ``roi_{i}/dt3_smooth`` of an artifact stored with
+    ``store_smooth: residual`` is rebuilt from ``dt3`` and ``dt3_res``
+    (:func:`lampflow.chamfer.smooth_from_residual`: the same bits that ``store_smooth: float32``
+    stores); a stored array comes back as stored, as float32 (``dt3``: its float16 values).
+    The reader for refinement (stages/refinement.py ``_roi_tensor``)."""
+    if name in tensors:
+        return np.asarray(tensors[name], np.float32)
+    if name.endswith("/dt3_smooth"):
+        base = name[:-len("_smooth")]
+        if base in tensors and base + "_res" in tensors:
+            return chamfer.smooth_from_residual(np.asarray(tensors[base]), np.asarray(tensors[base + "_res"]))
+    return None
+
+
+def has_roi_array(tensors: ArrayTree, name: str) -> bool:
+    """Whether :func:`roi_array` gives ``name`` (stored, or derivable from the residual)."""
+    if name in tensors:
+        return True
+    base = name[:-len("_smooth")] if name.endswith("/dt3_smooth") else None
+    return base is not None and base in tensors and base + "_res" in tensors

@@ -3,6 +3,7 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
+import numba
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -362,3 +363,61 @@ def test_float16_storage_conversions_are_exact():
     np.testing.assert_array_equal(out[1], ref.view(np.uint16))
     # IDT3 of the stored float16 DT3 = IDT3 of its float32 values
     np.testing.assert_array_equal(ch.integral_images(d16), ch.integral_images(d16.astype(np.float32)))
+
+
+@pytest.mark.parametrize("penalty", [0.5, 1e-6])
+def test_stored_tensors_are_build_tensors_bits(penalty):
+    """The fused stored form (tensors stage) = build_tensors' tensors cast, bit for bit, in every
+    store mode, for an ROI and the whole frame; a 1e-6 px/bin penalty makes float16
+    subnormals (DT3 of 1e-6..3e-5 px), whose residuals need the int32 fallback."""
+    img = _rect_image()
+    rng = np.random.default_rng(3)
+    img = np.clip(img.astype(float) + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+    for box in [(10, 5, 97, 71), None]:
+        ref = ch.build_tensors(img, box, penalty_px_per_bin=penalty)
+        bits = lambda a: a.view(np.uint32 if a.dtype == np.float32 else np.uint16).tobytes()  # noqa: E731
+        for store in ("float32", "float16", "residual"):
+            S = ch.stored_tensors(img, box, penalty_px_per_bin=penalty, store=store)
+            assert S.origin == ref.origin and S.box == ref.box and S.idt3 is None
+            np.testing.assert_array_equal(S.segments, ref.segments)
+            assert S.dt3.dtype == np.float16 and bits(S.dt3) == bits(ref.dt3.astype(np.float16))
+            if store == "float32":
+                assert S.dt3_smooth.dtype == np.float32 and bits(S.dt3_smooth) == bits(ref.dt3_smooth)
+            elif store == "float16":
+                assert bits(S.dt3_smooth) == bits(ref.dt3_smooth.astype(np.float16))
+            else:
+                assert S.dt3_smooth is None
+                assert S.dt3_res.dtype == (np.int16 if penalty == 0.5 else np.int32)
+                assert bits(ch.dt3_from_residual(S.dt3, S.dt3_res)) == bits(ref.dt3)
+                assert bits(ch.smooth_from_residual(S.dt3, S.dt3_res)) == bits(ref.dt3_smooth)
+            assert set(S.cpu_ms) == set(ref.cpu_ms) and S.cpu_ms["total"] >= S.cpu_ms["rec"] > 0
+    if penalty == 0.5:
+        with pytest.raises(ValueError):
+            ch.stored_tensors(img, None, store="int8")
+        with pytest.raises(ValueError):
+            ch.dt3_from_residual(S.dt3, S.dt3_res[:, :-1])
+
+
+@numba.njit
+def _fast_vs_exact(u):
+    out = np.zeros(3, np.int64)  # compared, mismatching, outside the fast range
+    for k in range(u.shape[0]):
+        hb, back, other = ch._f16_fast(u[k])
+        if other:
+            out[2] += 1
+            continue
+        out[0] += 1
+        if hb != ch._f16_bits(u[k]) or back != ch._F16_TABLE_BITS[ch._f16_bits(u[k])]:
+            out[1] += 1
+    return out
+
+
+def test_branchless_float16_conversion_equals_the_exact_one():
+    # every 9973rd float32 bit pattern and the neighbours of every float16 rounding boundary
+    u = np.arange(3, 1 << 32, 9973, dtype=np.uint64).astype(np.uint32)
+    h = np.arange(0, 0x7C00, dtype=np.uint32)
+    mids = ((h.astype(np.uint64) << 13) + 0x38000000 + 0x1000).astype(np.uint32)  # halfway points
+    u = np.concatenate([u, mids, mids - 1, mids + 1, mids | 0x80000000, np.uint32([0, 0x80000000])])
+    u = u[~np.isnan(u.view(np.float32))]
+    n, bad, other = _fast_vs_exact(u)
+    assert bad == 0 and n > 0.4 * len(u) and other > 0

@@ -9,7 +9,7 @@ import pytest
 from lampflow import chamfer
 
 from lampflow.templatedb import camera_dir_O
-from lampflow.transforms import pose_from_row, pose_to_row, poses_from_table
+from lampflow.transforms import POSE_COLUMNS, pose_from_row, pose_to_row, poses_from_table
 from lampflow.stages.candidates import detect_candidates
 from lampflow.stages import selection as sstage
 from lampflow.stages.tensors import compute_tensors
@@ -216,7 +216,12 @@ def test_model_without_a_kept_hypothesis_gets_a_start(catalogue, templates, mode
     assert got.hyp_model_id.item() == ("model_4" if mode == "twins" else "model_1")
     rest = sel[mode][sel[mode].model_id != "model_1"].reset_index(drop=True)
     if mode == "twins":
-        # the twin's PnP pose is model_1's own: the same row as if model_1's had been kept
+        # the same row as if model_1's own hypothesis had been kept with the twin's PnP pose
+        # (the candidates stage may fit the twins' poses a little differently)
+        src = cand[cand.hyp_id == got.hyp_id.item()].iloc[0]
+        cand = cand.copy()
+        m1 = cand.kept & (cand.model_id == "model_1")
+        cand.loc[m1, list(POSE_COLUMNS)] = src[list(POSE_COLUMNS)].to_numpy(float)
         full = compute_tensors(img, CAMERA, cand, templates, {})
         ref = sstage.select_models(CAMERA, cand, templates, full["rois"], full["tensors"], params)["selection"]
         ref = ref[ref.model_id == "model_1"].iloc[0]
@@ -255,3 +260,132 @@ def test_corner_displacement_and_the_pnp_prior(catalogue, templates):
     assert (strong.depth_scale, strong.du_px, strong.dv_px, strong.pose_source) == (1.0, 0.0, 0.0, "pnp")
     np.testing.assert_allclose(pose_from_row(strong)[:3, 3], T[:3, 3], atol=1e-9)
     assert out[0.0].cost <= strong.cost + 1e-12       # the prior trades cost for staying on the fit
+
+
+# ---- the stage's faster routes give the same bits as the routes they replace (s6f)
+
+def test_line_raster_equals_cv2_line():
+    # chamfer._line8_shift4 (numba) draws what cv2.line(..., LINE_8, shift=4) draws, incl.
+    # end points off the image (clipped), reversed and degenerate segments
+    rng = np.random.default_rng(5)
+    for t in range(4000):
+        h, w = int(rng.integers(1, 50)), int(rng.integers(1, 50))
+        lim = [(-160, 16 * (max(h, w) + 10)), (0, 16 * max(h, w)), (-3200, 3200)][t % 3]
+        p = rng.integers(*lim, 4)
+        if t % 50 == 0:
+            p[2:] = p[:2]
+        a = np.full((h, w), 255, np.uint8)
+        b = a.copy()
+        cv2.line(a, (int(p[0]), int(p[1])), (int(p[2]), int(p[3])), 0, 1, cv2.LINE_8, 4)
+        chamfer._line8_shift4(b, *(int(v) for v in p))
+        assert np.array_equal(a, b), (h, w, p)
+
+
+def test_fast_raster_and_direct_costs_equal_the_originals():
+    rng = np.random.default_rng(6)
+    for t in range(300):
+        h, w = int(rng.integers(5, 160)), int(rng.integers(5, 160))
+        m = int(rng.integers(0, 120))
+        a = np.c_[rng.uniform(-20, w + 20, m), rng.uniform(-20, h + 20, m)]
+        th = rng.uniform(0, 2 * np.pi, m)
+        segs = np.c_[a, a + rng.exponential(15, m)[:, None] * np.c_[np.cos(th), np.sin(th)]]
+        for x, y in zip(chamfer.raster_segments(segs, (h, w), 60), chamfer.raster_segments_fast(segs, (h, w), 60)):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        if m and t % 10 == 0:
+            q = segs[rng.permutation(m)[: max(m // 2, 1)]] + rng.normal(0, 2, (max(m // 2, 1), 4))
+            box = (-5, -5, w + 5, h + 5)
+            for x, y in zip(chamfer.segment_costs_direct(segs, box, q),
+                            chamfer.segment_costs_direct_fast(segs, box, q)):
+                assert np.array_equal(x, y)
+
+
+def test_costs_from_stored_dt3_equal_costs_from_idt3(catalogue, templates):
+    # the stage reads the float16 DT3 the tensors stage stores and sums along the looked-up
+    # lines only (chamfer.shift_costs_dt3): the same bits as integrating IDT3 first
+    from lampflow.stages.tensors import project_template, roi_tensors
+    from lampflow.templatedb import view_slice
+    T_true = lamp_pose(VIEWS[0])
+    img = render_lamps([(catalogue.models["model_4"], T_true)])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    tens = compute_tensors(img, CAMERA, cand, templates, {})
+    rng = np.random.default_rng(7)
+    for rid in tens["rois"].roi_id:
+        R = roi_tensors(tens["tensors"], rid, smooth=False, dt3=False)
+        D = sstage.roi_dt3(tens["tensors"], rid)
+        assert D.idt3 is None and D.dt3.dtype == np.float16
+        db = templates.subtree("models/model_4")
+        tmpl = [project_template(CAMERA, T_true, view_slice(db, v, "segments")) for v in range(0, 40, 7)]
+        x0, y0, x1, y1 = R.box
+        a = np.c_[rng.uniform(x0 - 30, x1 + 30, 300), rng.uniform(y0 - 30, y1 + 30, 300)]   # incl. off-ROI
+        th = rng.uniform(0, 2 * np.pi, 300)
+        tmpl.append(np.c_[a, a + rng.uniform(0, 60, 300)[:, None] * np.c_[np.cos(th), np.sin(th)]])
+        segs = np.concatenate(tmpl)
+        starts = np.r_[0, np.cumsum([len(s) for s in tmpl])]
+        for shifts in (np.zeros((1, 2)), sstage.translation_grid(4, 2)):
+            ref = chamfer.shift_costs(R, segs, starts, shifts)
+            assert np.isfinite(ref).all() and (ref < 1).any()
+            assert np.array_equal(chamfer.shift_costs_dt3(D, segs, starts, shifts), ref)
+            fresh = sstage.roi_dt3(tens["tensors"], rid)   # integrates IDT3 itself when the shifts need it
+            assert np.array_equal(sstage.fdcm_costs(fresh, segs, starts, shifts), ref)
+
+
+def test_batched_rotations_equal_one_by_one():
+    rng = np.random.default_rng(8)
+    for t in range(200):
+        T = lamp_pose(VIEWS[t % 3])
+        T[:3, 3] *= rng.uniform(0.5, 3)
+        D = rng.normal(size=(4, 3))
+        D[0] = camera_dir_O(T) * 3.0   # no turn
+        got = sstage.turn_to_views(T, D)
+        assert all(np.array_equal(g, sstage.turn_to_view(T, d)[:3, :3]) for g, d in zip(got, D))
+    Ts = [lamp_pose(v) for v in VIEWS]
+    assert sstage.pose_rows_of(Ts) == [pose_to_row(T) for T in Ts]
+
+
+def test_selection_table_is_the_same_from_idt3(catalogue, templates, monkeypatch):
+    # the whole table from the stored DT3 route = the table from fully integrated IDT3
+    from lampflow.stages.tensors import roi_tensors
+    img = render_lamps([(catalogue.models["model_1"], lamp_pose(VIEWS[2])),
+                        (catalogue.models["model_3"], lamp_pose(VIEWS[0]))])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    tens = compute_tensors(img, CAMERA, cand, templates, {})
+    fast = sstage.select_models(CAMERA, cand, templates, tens["rois"], tens["tensors"], {})["selection"]
+    monkeypatch.setattr(sstage, "roi_dt3", lambda t, rid: roi_tensors(t, rid, smooth=False, dt3=False))
+    ref = sstage.select_models(CAMERA, cand, templates, tens["rois"], tens["tensors"], {})["selection"]
+    assert len(ref) >= 2 and ref.chosen.any()
+    pd.testing.assert_frame_equal(fast, ref, check_exact=True)
+
+
+def test_backward_cost_equals_the_reference_route(catalogue, templates):
+    # backward_cost (LineString hull, numba raster, bin-ordered DT search) = the route it
+    # replaced: MultiPoint hull buffered by BaseGeometry.buffer, segment_costs_direct
+    import shapely
+    from lampflow.stages.tensors import project_template
+    from lampflow.templatedb import view_slice
+    T_true = lamp_pose(VIEWS[1])
+    img = render_lamps([(catalogue.models["model_4"], T_true)])
+    cand = detect_candidates(img, CAMERA, catalogue, {})["candidates"]
+    tens = compute_tensors(img, CAMERA, cand, templates, {})
+    R = sstage.roi_dt3(tens["tensors"], int(tens["rois"].roi_id.iloc[0]))
+    db = templates.subtree("models/model_4")
+    rng = np.random.default_rng(9)
+    n_nonzero = 0
+    for t in range(12):
+        T = sstage.shifted_pose(T_true, *rng.normal(0, 3, 2), CAMERA)
+        segs = project_template(CAMERA, T, view_slice(db, int(rng.integers(0, 40)), "segments"))
+        got = sstage.backward_cost(R, segs, 3.0)
+        img_s = np.asarray(R.segments, np.float64)
+        hull = shapely.MultiPoint(segs.reshape(-1, 2)).convex_hull.buffer(3.0)
+        mid = 0.5 * (img_s[:, :2] + img_s[:, 2:])
+        near = img_s[shapely.contains_xy(hull, mid[:, 0], mid[:, 1])]
+        if len(near) == 0:
+            assert got == 0.0
+            continue
+        r = int(np.ceil(R.truncate_px)) + 2
+        lo = np.floor(np.minimum(near[:, :2], near[:, 2:]).min(axis=0)).astype(int) - r
+        hi = np.ceil(np.maximum(near[:, :2], near[:, 2:]).max(axis=0)).astype(int) + r + 1
+        c, l = chamfer.segment_costs_direct(segs, (lo[0], lo[1], hi[0], hi[1]), near, n_bins=R.n_bins,
+                                            truncate_px=R.truncate_px, penalty_px_per_bin=R.penalty_px_per_bin)
+        assert got == chamfer.template_cost(c, l, R.truncate_px)
+        n_nonzero += got > 0
+    assert n_nonzero >= 6

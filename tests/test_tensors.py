@@ -106,8 +106,9 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         g = f"roi_{r.roi_id}"
         shape = (60, r.y1 - r.y0, r.x1 - r.x0)
         assert tree[f"{g}/dt3"].shape == shape and f"{g}/idt3" not in tree  # IDT3: the reader integrates
-        assert tree[f"{g}/dt3_smooth"].shape == shape
-        assert tree[f"{g}/dt3"].dtype == np.float16 and tree[f"{g}/dt3_smooth"].dtype == np.float32
+        # default store_smooth: residual — no dt3_smooth stored, an int16 residual instead
+        assert f"{g}/dt3_smooth" not in tree and tree[f"{g}/dt3_res"].shape == shape
+        assert tree[f"{g}/dt3"].dtype == np.float16 and tree[f"{g}/dt3_res"].dtype == np.int16
         assert tree.attrs[g]["box"] == [r.x0, r.y0, r.x1, r.y1]
         assert r.bytes_dt3 == 4 * tree[f"{g}/dt3"].size and r.n_segments > 4  # float32 in memory (Table 4)
         assert r.total_ms >= r.edge_ms + r.dist_ms + r.rec_ms + r.integ_ms + r.smth_ms - 1e-6
@@ -122,7 +123,13 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         # float32 back and an IDT3 integrated from the stored DT3
         ref = chamfer.build_tensors(img, (r.x0, r.y0, r.x1, r.y1), **tstage.tensor_options({}))
         np.testing.assert_array_equal(tree[f"{g}/dt3"], ref.dt3.astype(np.float16))
-        np.testing.assert_array_equal(tree[f"{g}/dt3_smooth"], ref.dt3_smooth)  # refinement's input: exact
+        # refinement's input, rebuilt from the residual: the float32 values bit for bit
+        assert tstage.has_roi_array(tree, f"{g}/dt3_smooth")
+        smooth = tstage.roi_array(tree, f"{g}/dt3_smooth")
+        assert smooth.dtype == np.float32 and smooth.view(np.uint32).tobytes() == ref.dt3_smooth.view(np.uint32).tobytes()
+        dt3 = chamfer.dt3_from_residual(tree[f"{g}/dt3"], tree[f"{g}/dt3_res"])
+        assert dt3.view(np.uint32).tobytes() == ref.dt3.view(np.uint32).tobytes()
+        assert np.abs(tree[f"{g}/dt3_res"]).max() <= 4096 and (tree[f"{g}/dt3_res"] != 0).any()
         assert back.dt3.dtype == back.idt3.dtype == back.dt3_smooth.dtype == np.float32
         np.testing.assert_array_equal(back.idt3, chamfer.integral_images(back.dt3))
         assert np.abs(back.dt3 - ref.dt3).max() <= 30.0 * 2.0 ** -11  # float16: half an ulp at 16-32 px
@@ -133,26 +140,52 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         np.testing.assert_array_equal(ids.idt3, back.idt3)
 
 
-def test_smoothed_tensor_can_be_stored_float16(catalogue, templates, two_lamp_frame):
+def test_smoothed_tensor_can_be_stored_float32_or_float16(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
-    a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})["tensors"]
+    r = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})["tensors"]
+    a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float32"})["tensors"]
     b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float16"})["tensors"]
-    assert sorted(a) == sorted(b)
+    assert sorted(a) == sorted(b) == sorted(k.replace("dt3_res", "dt3_smooth") for k in r)
     for k in a:
         if k.endswith("dt3_smooth"):
-            assert b[k].dtype == np.float16
+            assert a[k].dtype == np.float32 and b[k].dtype == np.float16
             np.testing.assert_array_equal(b[k], a[k].astype(np.float16))
+            # the residual layout gives refinement the float32 layout's array, bit for bit
+            assert tstage.roi_array(r, k).tobytes() == tstage.roi_array(a, k).tobytes() == a[k].tobytes()
         else:
             np.testing.assert_array_equal(a[k], b[k])
+            np.testing.assert_array_equal(a[k], r[k])
     with pytest.raises(ValueError):
         tstage.compute_tensors(img, CAMERA, cand, templates, {"store_smooth": "int8"})
+
+
+def test_refinement_gives_the_same_detections_from_either_layout(catalogue, templates, two_lamp_frame):
+    """refinement reads dt3_smooth through tensors.roi_array: stored (float32) or rebuilt
+    from the residual, the detections are identical."""
+    import yaml
+
+    from lampflow.stages.refinement import refine_detections
+    from lampflow.stages.selection import select_models
+
+    stages = yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"]
+    img, cand, _ = two_lamp_frame
+    dets = []
+    for sd in ("residual", "float32"):
+        out = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": sd})
+        sel = select_models(CAMERA, cand, templates, out["rois"], out["tensors"],
+                            stages["selection"]["params"])["selection"]
+        d = refine_detections(img, CAMERA, sel, out["tensors"], out["rois"], templates, catalogue,
+                              params=stages["refinement"]["params"])["detections"]
+        dets.append(d)
+    assert len(dets[0]) >= 1
+    pd.testing.assert_frame_equal(dets[0], dets[1])
 
 
 def test_parallel_rois_give_identical_tensors(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
     a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
     b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 2})
-    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6  # 2 ROIs × (dt3, dt3_smooth, segments)
+    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6  # 2 ROIs × (dt3, dt3_res, segments)
     for k in a["tensors"]:
         np.testing.assert_array_equal(a["tensors"][k], b["tensors"][k])
     cols = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments"]
