@@ -76,6 +76,10 @@ stages:
       louvre_min_fill: 0.15     # ... the two fill >= this of their joint hull
       recessed_emitters: true   # fit a recessed emitter's (model_4 reflector, depth from the mesh) lit outline, not its opening ...
       recess_min_cells: 3       # ... on blobs merged from at least this many contours (louvre cells)
+      lip_emitters: false       # flush emitters (models 1-3): corners corrected for the bezel lip hiding the near rim (refine_lip_pose); off: with
+                                # the 0.8 level demo own-model corner error 1.344 -> 1.666 px, lab+office 0.846 -> 1.100 (glare uncancelled); with level
+                                # 1.0 0.545 px (demo 640x480) / 0.821 (lab+office 640x480) but lab+office poses within 10 % 0.71, and
+                                # tests/test_selection.py's glare-free renders fail (stages/candidates.py)
       min_blob_area_px: 20.0    # px^2, smaller blobs get a row but no hypothesis
       border_margin_px: 1.5     # px; blobs whose polygon has a side along the image border get no hypothesis (with a pose: border_pnp); -1: off
       border_side_ratio: 0.5    # ... if that side is at least this fraction of the polygon's longest side

@@ -25,7 +25,10 @@ Figures (issue 5 acceptance):
   ``corner_err_med_elig_px``), and for the eligible lamps wholly inside the image
   (``corner_err_med_inimage_elig_px``: the synth's visible fraction counts a lamp's own
   bezel, which hides >= 1 % at almost every oblique view). The ground truth is the *nominal* emitter; the synth
-  renders every lamp with its dimensions off by ~1 % (synth.yaml ``scale``);
+  renders every lamp with its dimensions off by ~1 % (synth.yaml ``scale``). Those figures
+  use the first model row's corners of the matched blob (lampflow.evaluation); each pooled
+  figure is followed by the same median over the corners of a row of the lamp's own model
+  (``corner_error_own_px``; the bezel-lip correction makes a blob's corners differ by model);
 * ms per frame (stage only, decoding excluded) and kept hypotheses per frame —
   what reaches the tensor stage.
 
@@ -55,7 +58,8 @@ sys.path.insert(0, str(ROOT))
 
 from lampflow.camera import read_camera_yaml  # noqa: E402
 from lampflow.catalogue import load_catalogue  # noqa: E402
-from lampflow.evaluation import eligible_lamps, load_ground_truth, match_candidates, polygon_iou, emitter_polygon  # noqa: E402
+from lampflow.evaluation import (corner_error_px, eligible_lamps, emitter_polygon, load_ground_truth,  # noqa: E402
+                                 match_candidates, polygon_iou)
 from lampflow.stages.candidates import DEFAULT_PARAMS, detect_candidates  # noqa: E402
 from lampflow.transforms import invert, pose_from_tq, poses_from_table  # noqa: E402
 
@@ -185,6 +189,20 @@ def evaluate_survey(d: Path, catalogue, params: dict, use_poses: bool = True) ->
             terr.append(float(np.min(np.linalg.norm(poses_from_table(h)[:, :3, 3] - t_true, axis=1))
                               / np.linalg.norm(t_true)))
         lamps["t_err_rel"] = terr
+        # corner error of the corners of a row of the lamp's own model (a kept one first): with the
+        # bezel-lip correction (stages/candidates.py, refine_lip_pose) each model's rows carry their
+        # own corners, while corner_error_px is the first model row's (model_1's for every blob)
+        own_err = []
+        gt_px = dict(zip(vis["lamp_id"], vis["emitter_px"]))
+        for l, b in zip(lamps["lamp_id"], lamps["blob_id"]):
+            h = cands[(cands["blob_id"] == b) & (cands["model_id"] == model_of.get(l))] if b >= 0 else cands.iloc[:0]
+            if not len(h):
+                own_err.append(np.nan)
+                continue
+            h = h.sort_values("kept", ascending=False, kind="stable")
+            own_err.append(corner_error_px(np.asarray(json.loads(h["corners_px"].iloc[0]), float),
+                                           np.asarray(json.loads(gt_px[l]), float)))
+        lamps["corner_error_own_px"] = own_err
         lamps["frame_id"] = fid
         lamps["state"] = [state_of.get(l, "") for l in lamps["lamp_id"]]
         short = dict(zip(vis["lamp_id"], [short_side_px(e) for e in vis["emitter_px"]]))
@@ -355,6 +373,10 @@ def main(argv=None) -> int:
         by = u.groupby("state")["corner_error_px"].agg(["median", "size"]).round(3).to_dict("index")
         print(f"pooled corner error median, {name}: all {u['corner_error_px'].median():.3f} px (n={len(u)}); "
               f"by lamp state {by}")
+        if "corner_error_own_px" in u.columns:
+            byo = u.groupby("state")["corner_error_own_px"].agg(["median", "size"]).round(3).to_dict("index")
+            print(f"  ... corners of the lamp's own model's row: all {u['corner_error_own_px'].median():.3f} px "
+                  f"(n={int(u['corner_error_own_px'].notna().sum())}); by lamp state {byo}")
     for size in sorted({r["survey"].rsplit("_", 1)[1] for r in rows}):
         t = np.concatenate([p["_times"] for p, r in zip(pooled, rows) if r["survey"].endswith(size)])
         k = np.concatenate([p["_kept"] for p, r in zip(pooled, rows) if r["survey"].endswith(size)])

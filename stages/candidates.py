@@ -206,6 +206,41 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    hide the far cells completely, the lit chain covers only part of the opening and
    no pose fits (those frames mostly give no kept model_4 hypothesis; some keep a
    shorter model, model_2 / model_3, see the closing note).
+   Not in the paper (``lip_emitters``, default **off**, see the end of this paragraph): a
+   flush emitter (models 1–3) sits
+   behind a bezel lip, the inner wall of the frame ring standing :func:`emitter_lip_m`
+   below the emitter plane (6 mm for models 1–2, 4 mm for model_3, from the mesh). On
+   every side the camera is beyond, the lip hides the emitter's rim and the polygon's
+   side is the lip's bottom edge, inside the emitter by the lip's projected height
+   (0.5–1 px at 2 m); on the other sides the emitter is seen to its edge. A hypothesis
+   whose pose passes the filters is refined so that the emitter seen past its lip fits
+   the polygon (:func:`refine_lip_pose`: the polygon corrected under the current pose
+   with :func:`recessed_outline_px`'s geometry, then OpenCV's LM; the horizontal-emitter
+   pose likewise), kept if it still passes, and its ``corners_px`` are the corrected
+   corners (the emitter's, as the PnP uses them). Only passing poses: on every pose the
+   stage was 2.4× slower on lab + office. Why, measured on the eligible lamps wholly in
+   the image of benchmarks/candidates.py's surveys (seeds 101/202/303, profiles across
+   each side of the rendered emitter, /tmp/s6a/prof.py in the closing note of issue 5):
+   at the 0.8 iso-level the sides the camera is beyond lie −0.00 px (demo) / −0.06 px
+   (lab + office) from the emitter's edge and the others +0.97 / +0.55 px, while the
+   lip's projected height is 0.94 / 0.46 px; with the lip correction both kinds agree
+   (sides beyond / others: +0.83 / +0.97 px demo, +0.41 / +0.55 px lab + office): what is
+   left is the glare's uniform outward shift. Rendered model_2 / model_3 lamps with their bezel and a glaring
+   emitter (tests/test_candidates.py): corner error 0.89 → 0.24 and 0.62 → 0.09 px,
+   distance error 4.1 → 0.8 and 1.9 → 0.3 cm. Why off by default: on the synthetic surveys
+   the glare's outward shift at the 0.8 iso-level is not cancelled any more by the lip on
+   the near sides, so the corrected polygon is uniformly too large: demo (seeds 101/202/303,
+   150 frames, 640×480 + 800×600, n = 652) median corner error 1.344 px (every row the
+   blob's polygon) → 1.666 px (the own model's corrected row), median relative translation
+   error of the best kept own-model hypothesis 0.031 → 0.040; lab + office (seeds
+   101/202/303, both sizes, n = 1291) 0.846 → 1.100 px (dim lamps, no glare: 0.818 → 0.409;
+   healthy 0.829 → 1.108), eligible lamp-frames with an own-model pose within 10 % of the
+   distance 0.983 → 0.887. With ``subpixel_level`` 1.0 the corner error is 0.545 px (demo,
+   640×480, n = 325; translation 0.012) and 0.821 px (lab + office, 640×480, n = 648), but
+   there only 0.713 of the lab + office lamp-frames get a pose within 10 %, and level 1.0
+   puts glare-free edges ~1.5 px inside (rendered lamps of tests/test_selection.py then
+   fail its coarse-pose bound, model_2: 8.6 % > 8 %). The glare's size could not be read
+   off a blob's own edge profile (closing note of issue 5), which is what it would take.
 7. Filters on distance, roll, tilt (and reprojection error, cheirality), each
    failing test recorded in ``reason``. The reprojection tolerance is
    ``max(max_reproj_px, max_reproj_rel × longest polygon side)``: a fixed 3 px
@@ -324,7 +359,9 @@ k          int     number of polygon corners fitted (0 if none)
 corners_px str     JSON list of [u, v] (frame px): the fitted polygon, in the
                    order of the model's ``emitter_corners`` (the PnP correspondence);
                    a recessed emitter's rows (model_4, step 6): its opening as the
-                   hypothesis' pose projects it;
+                   hypothesis' pose projects it; a flush emitter behind a bezel lip
+                   (models 1–3, ``lip_emitters``, step 6): the polygon corrected for
+                   the lip under that model's pose (so a blob's rows differ by model);
                    blob-only rows: the polygon for the smallest catalogue k, or
                    the blob's hull when no polygon could be fitted
 blob_area_px float area of the blob's member contours (``cv2.contourArea`` summed), px²;
@@ -399,6 +436,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "louvre_min_fill": 0.15,
     "recessed_emitters": True,
     "recess_min_cells": 3,
+    "lip_emitters": False,
     "min_blob_area_px": 20.0,
     "border_margin_px": 1.5,
     "border_side_ratio": 0.5,
@@ -1519,16 +1557,18 @@ def world_tilt_deg(T_C_O: np.ndarray, R_W_C: np.ndarray | None) -> float:
 
 
 # --------------------------------------------------------------------------- recessed emitters
-_RECESS_CACHE: dict[tuple, float] = {}
+_MESH_FACTS: dict[tuple, float] = {}
 
 
-def _recess_cached(model) -> float:
+def mesh_fact(fn, model) -> float:
+    """``fn(model)`` (:func:`emitter_recess_m`, :func:`emitter_lip_m`: mesh queries) once per
+    model and mesh in a process, not once per frame."""
     m = getattr(model, "mesh", None)
-    key = (model.id, np.asarray(model.emitter_corners, float).tobytes(),
+    key = (fn.__name__, model.id, np.asarray(model.emitter_corners, float).tobytes(),
            None if m is None else (len(m.faces), float(np.asarray(m.vertices).sum())))
-    if key not in _RECESS_CACHE:
-        _RECESS_CACHE[key] = emitter_recess_m(model)
-    return _RECESS_CACHE[key]
+    if key not in _MESH_FACTS:
+        _MESH_FACTS[key] = fn(model)
+    return _MESH_FACTS[key]
 
 
 def emitter_recess_m(model, grid_px: int = 160) -> float:
@@ -1646,6 +1686,98 @@ def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.n
     return T, float(np.sqrt(np.mean(np.sum((q - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
 
 
+# --------------------------------------------------------------------------- bezel lips
+def emitter_lip_m(model, band_m: float = 0.002) -> float:
+    """Height (m) of the bezel lip that stands below a flush emitter's edge, from the catalogue mesh.
+
+    The mesh vertices within ``band_m`` of the emitter polygon's outline (in x, y) that lie
+    below the emitter plane (z_O > 0, towards the floor): the inner wall of the frame ring
+    around the opening. Their largest z_O: 6 mm for models 1–2, 4 mm for model_3
+    (scripts/make_catalogue_meshes.py), 0 without a mesh or a lip.
+    """
+    em = np.asarray(model.emitter_corners, float)
+    mesh = getattr(model, "mesh", None)
+    if mesh is None or len(em) < 3:
+        return 0.0
+    from shapely import distance, points
+    V = np.asarray(mesh.vertices, float)
+    below = V[V[:, 2] > 1e-6]
+    if not len(below):
+        return 0.0
+    near = distance(Polygon(em[:, :2]).exterior, points(below[:, :2])) <= band_m
+    return float(below[near, 2].max()) if near.any() else 0.0
+
+
+def lip_emitter_corners(T_C_O: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, lip_m: float,
+                        camera) -> np.ndarray | None:
+    """The emitter's image corners for a polygon that is its outline seen past a bezel lip.
+
+    A lip of height ``lip_m`` below the emitter's edge hides the emitter's rim on each side
+    the camera is beyond (outside that side's line): there the visible edge is the lip's
+    bottom edge. That is the geometry of a recessed emitter (:func:`recessed_outline_px`)
+    with the opening at z_O = ``lip_m`` and the emitter ``lip_m`` behind it (that function's
+    frame shifted by ``lip_m`` along +z_O). Returns ``corners_px`` + (emitter corners − lit
+    outline corners, both projected with ``T_C_O``), None when the outline cannot be formed.
+    """
+    T_lip = T_C_O.copy()
+    T_lip[:3, 3] = T_C_O[:3, 3] + lip_m * T_C_O[:3, 2]      # T_C_O · translation(0, 0, lip_m)
+    # the difference in undistorted px (pinhole, no cv2.projectPoints: the stage's hot path):
+    # the shift is < 2 px, so the lens distortion changes it by a negligible fraction
+    q = recessed_outline_px(T_lip, corners_O, lip_m, camera, undistorted=True)
+    if q is None:
+        return None
+    X = np.asarray(corners_O, float) @ T_C_O[:3, :3].T + T_C_O[:3, 3]
+    p = (X[:, :2] / X[:, 2:3]) @ camera.K[:2, :2].T + camera.K[:2, 2]
+    return np.reshape(corners_px, (-1, 2)) + p - q
+
+
+def refine_lip_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, lip_m: float, camera,
+                    iterations: int = 1) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Pose of a flush emitter behind a bezel lip whose lit outline fits ``corners_px``.
+
+    Fixed-point iteration from the PnP pose ``T0``: the polygon is corrected to the emitter's
+    corners under the current pose (:func:`lip_emitter_corners`: a shift of the sides the
+    camera is beyond by the lip's projected height, < 2 px) and the pose refined on it by
+    OpenCV's LM (``cv2.solvePnPRefineLM``, as the PnP). The correction changes with the
+    pose by a small fraction of itself (it is < 2 px; the pose moves the corners by about
+    as much), so one iteration is enough (the difference to two in the closing note of
+    issue 5); not an LM over the outline as :func:`refine_recessed_pose`: far cheaper.
+    Returns ``(T_C_O, RMS px to the corrected corners, corrected corners (k, 2))`` or None.
+    """
+    obj = np.ascontiguousarray(corners_O, np.float64).reshape(-1, 1, 3)
+    T = T0
+    for _ in range(iterations):
+        c = lip_emitter_corners(T, corners_O, corners_px, lip_m, camera)
+        if c is None:
+            return None
+        rvec = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0]
+        rvec, tvec = cv2.solvePnPRefineLM(obj, np.ascontiguousarray(c, np.float64).reshape(-1, 1, 2), camera.K,
+                                          camera.dist, rvec, np.ascontiguousarray(T[:3, 3], np.float64).reshape(3, 1))
+        T = _pose(rvec, tvec)
+        if not T[2, 3] > 0:
+            return None
+    c = lip_emitter_corners(T, corners_O, corners_px, lip_m, camera)
+    if c is None:
+        return None
+    return T, reprojection_rms(T, corners_O, c, camera), c
+
+
+def _lip_horizontal(g: tuple, corners_O: np.ndarray, corners_px: np.ndarray, lip_m: float, camera,
+                    R_W_C: np.ndarray, refine_below_px: float, iterations: int = 1) -> tuple | None:
+    """:func:`refine_lip_pose` for the horizontal-emitter pose (``gravity_pnp``): the polygon corrected
+    for the lip under the current pose, :func:`solve_horizontal_emitter_pose` on it.
+    Returns ``(T_C_O, RMS px, corrected corners)``, or ``g`` unchanged when a step fails."""
+    T, c = g[0], None
+    for _ in range(iterations):
+        c = lip_emitter_corners(T, corners_O, corners_px, lip_m, camera)
+        h = None if c is None else solve_horizontal_emitter_pose(corners_O, c, camera, R_W_C, refine_below_px)
+        if h is None:
+            return g
+        T = h[0]
+    c = lip_emitter_corners(T, corners_O, corners_px, lip_m, camera)
+    return g if c is None else (T, reprojection_rms(T, corners_O, c, camera), c)
+
+
 # --------------------------------------------------------------------------- stage
 def _corners_json(p: np.ndarray) -> str:
     # json.dumps' own format (float repr, ", " separators) written out: ~4× faster, same string
@@ -1719,7 +1851,8 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     alt_ratio = float(p["polygon_alt_ratio"])
     models = list(catalogue.models.values())
     model_k = {m.id: len(np.asarray(m.emitter_corners)) for m in models}
-    recess = {m.id: _recess_cached(m) if p["recessed_emitters"] else 0.0 for m in models}
+    recess = {m.id: mesh_fact(emitter_recess_m, m) if p["recessed_emitters"] else 0.0 for m in models}
+    lip = {m.id: mesh_fact(emitter_lip_m, m) if p["lip_emitters"] and recess[m.id] == 0 else 0.0 for m in models}
     model_shifts = {m.id: correspondence_shifts(m, model_k[m.id]) for m in models}
     ks = sorted({k for k in model_k.values() if k >= 4})
     nan_pose = {c: float("nan") for c in POSE_COLUMNS}
@@ -1782,9 +1915,11 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                 cut_k = cuts[k] if k in cuts and cuts[k].any() else None
                 if cut_k is not None:
                     rec = 0.0
+                # a flush emitter behind a bezel lip: the polygon is its outline seen past the lip
+                lip_m = lip[model.id] if rec == 0 and cut_k is None else 0.0
                 for s in model_shifts[model.id]:
                     img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
-                    cache_key = (corners_O.tobytes(), rec, s)
+                    cache_key = (corners_O.tobytes(), rec, lip_m, s)
                     if cache_key not in solved:
                         # Of the pose solutions of this correspondence keep the one that
                         # passes the filters, else the one closest to the image.
@@ -1802,6 +1937,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                             sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
                                     if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
                         gravity = R_W_C is not None and p["gravity_pnp"] and cut_k is None
+                        horizontal = False      # sols are the horizontal-emitter solve's
                         while sols:
                             for T, reproj in sols:
                                 if not np.all(np.isfinite(T)):
@@ -1813,9 +1949,24 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                                 if cut_k is not None and inside_fraction(T, corners_O, camera) \
                                         < float(p["border_min_inside_frac"]):
                                     reasons.append("border_cut")
+                                c_lip = None
+                                if lip_m > 0 and not reasons:
+                                    # behind a bezel lip: the emitter's corners and their pose (refine_lip_pose);
+                                    # only for poses that pass (the correction is < 2 px, and on every pose it
+                                    # made lab + office 2.4x slower), and kept only if it still passes
+                                    ref = (_lip_horizontal((T, reproj), corners_O, img, lip_m, camera, R_W_C,
+                                                           4.0 * float(p_blob["max_reproj_px"])) if horizontal
+                                           else refine_lip_pose(T, corners_O, img, lip_m, camera))
+                                    if ref is not None and len(ref) == 3:
+                                        d2, r2, t2 = pose_angles(ref[0])
+                                        w2 = world_tilt_deg(ref[0], R_W_C)
+                                        if not filter_reasons(d2, r2, t2, ref[1], ref[0][2, 3], p_blob,
+                                                              off_axis_deg(ref[0]), w2):
+                                            T, reproj, c_lip = ref
+                                            dist, roll, tilt, wtilt = d2, r2, t2, w2
                                 key = (bool(reasons), reproj)
                                 if best is None or key < best[0]:
-                                    best = (key, T, reproj, dist, roll, tilt, wtilt, reasons)
+                                    best = (key, T, reproj, dist, roll, tilt, wtilt, reasons, c_lip)
                             sols = []
                             # no unconstrained pose passes: try the emitter horizontal (needs the frame's pose);
                             # not when even the 6-DOF fit misses the reprojection tolerance: the 4-DOF one
@@ -1828,13 +1979,15 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                                 if g is not None and rec > 0:
                                     g = refine_recessed_pose(g[0], corners_O, img, rec, camera) or g
                                 sols = [g] if g is not None else []
+                                horizontal = True
                         solved[cache_key] = best
                     best = solved[cache_key]
                     if best is None:
                         continue
-                    _, T, reproj, dist, roll, tilt, wtilt, reasons = best
-                    # a recessed emitter's row gives its opening as the pose projects it, not the lit outline
-                    corners = camera.project(T, corners_O) if rec > 0 else img
+                    _, T, reproj, dist, roll, tilt, wtilt, reasons, c_lip = best
+                    # a recessed emitter's row gives its opening as the pose projects it, not the lit outline;
+                    # a flush emitter behind a lip its corners corrected for the lip (refine_lip_pose)
+                    corners = camera.project(T, corners_O) if rec > 0 else img if c_lip is None else c_lip
                     out.append({**base, "model_id": model.id, "k": k,
                                  "corners_px": _corners_json(corners), "_T": T,
                                  "distance_m": dist, "roll_deg": roll, "tilt_deg": tilt, "world_tilt_deg": wtilt,

@@ -812,9 +812,10 @@ def test_lamp_with_a_hidden_corner_gets_the_polygon_that_fits(catalogue):
         return df[(df["bbox_x0"] < uv[:, 0].max()) & (df["bbox_x1"] > uv[:, 0].min())
                   & (df["bbox_y0"] < uv[:, 1].max()) & (df["bbox_y1"] > uv[:, 1].min())]
 
-    old = own({"polygon_alt_ratio": 0.0})
+    # the frame is flat polygons without the lamps' bezels, so no lip correction (refine_lip_pose)
+    old = own({"polygon_alt_ratio": 0.0, "lip_emitters": False})
     assert not old["kept"].any() and old["reason"].str.contains("reproj").any()
-    rows = own({})
+    rows = own({"lip_emitters": False})
     kept = rows[rows["kept"] & (rows["model_id"] == "model_3")]
     assert len(kept) == 1
     T = pose_from_row(kept.iloc[0])
@@ -849,3 +850,78 @@ def test_fast_paths_equal_the_library_calls(catalogue):
     assert np.array_equal(_lm(fun, x0, jac, sc, 40), ref)
     T, rms = solve_horizontal_emitter_pose(model.emitter_corners, uv, CAM, T_W_C[:3, :3])
     assert np.isfinite(rms) and rms < 2.0
+
+
+# ------------------------------------------------------------------ bezel lip (issue 5)
+def render_glaring(model, T_C_O, camera=CAM800, over=10.0, glare=0.12, ss=3, seed=0):
+    """Frame of one lamp drawn from its catalogue mesh, the bezel lip in front of the emitter's rim
+    included (numpy z-buffer, ``ss``× supersampled and area-averaged: anti-aliased edges). The
+    emitter's radiance is ``over``× the sensor's saturation, with a lens' veiling glare: ``glare``
+    × the excess over saturation, blurred (σ 2 px), is added before the sensor clips (as the
+    synth's bloom does); then sensor blur (σ 0.6 px) and noise."""
+    K = camera.K.copy()
+    K[:2, :2] *= ss
+    K[:2, 2] = (K[:2, 2] + 0.5) * ss - 0.5          # pixel centres of the fine grid
+    fine = Camera(K=K, width=camera.width * ss, height=camera.height * ss)
+    m = model.mesh
+    light = np.array([0.3, -0.5, -0.8]) / np.linalg.norm([0.3, -0.5, -0.8])
+    s = (40 + 90 * np.abs((m.face_normals @ T_C_O[:3, :3].T) @ light)) / 255.0
+    c, ec = m.triangles_center, np.abs(np.asarray(model.emitter_corners))
+    emit = ((np.abs(c[:, 2]) < 0.003) & (m.face_normals[:, 2] > 0.5)
+            & (np.abs(c[:, 0]) <= ec[:, 0].max() + 1e-6) & (np.abs(c[:, 1]) <= ec[:, 1].max() + 1e-6))
+    s[emit] = over
+    _, fidx = lf_render.zbuffer(np.asarray(m.vertices), np.asarray(m.faces), fine, T_C_O)
+    rad = np.full(fidx.shape, 120 / 255.0, np.float32)
+    rad[fidx >= 0] = s[fidx[fidx >= 0]]
+    rad = cv2.resize(rad, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    rad = rad + glare * cv2.GaussianBlur(np.maximum(rad - 1.0, 0), (0, 0), 2.0)
+    img = cv2.GaussianBlur(np.clip(rad, 0, 1) * 255.0, (0, 0), 0.6)
+    img = img + np.random.default_rng(seed).normal(0, 2.0, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_emitter_lip_from_the_catalogue_mesh(catalogue):
+    from lampflow.stages.candidates import emitter_lip_m
+    # scripts/make_catalogue_meshes.py: a 6 mm bezel ring below models 1-2's opening, 4 mm below model_3's
+    assert emitter_lip_m(catalogue["model_1"]) == pytest.approx(0.006, abs=1e-6)
+    assert emitter_lip_m(catalogue["model_2"]) == pytest.approx(0.006, abs=1e-6)
+    assert emitter_lip_m(catalogue["model_3"]) == pytest.approx(0.004, abs=1e-6)
+
+
+@pytest.mark.parametrize("model_id,cam_W", [("model_3", [0.8, -1.3, 1.1]), ("model_2", [-1.2, 0.9, 0.9])])
+def test_lip_correction_on_a_glaring_emitter_behind_its_bezel(catalogue, model_id, cam_W):
+    # the lip hides the rim on the sides the camera is beyond (0.5-1 px here), the other sides are
+    # seen to the emitter's edge: without the correction those sides are short, with it all fit
+    from lampflow.stages.candidates import lip_emitter_corners
+    model = catalogue[model_id]
+    T_true = lamp_pose_C(cam_W)
+    gt = CAM800.project(T_true, model.emitter_corners)
+    img = render_glaring(model, T_true)
+
+    def own(params):
+        df = detect_candidates(img, CAM800, catalogue, params)["candidates"]
+        rows = df[df.kept & (df.model_id == model_id)]
+        assert len(rows)
+        errs = [corner_error_px(np.array(json.loads(c)), gt) for c in rows.corners_px]
+        return min(errs), pose_from_row(rows.iloc[int(np.argmin(errs))])
+
+    err_old, T_old = own({"lip_emitters": False})
+    err_new, T_new = own({"lip_emitters": True})
+    assert err_old > 0.45 and err_new < 0.3 and err_new < 0.5 * err_old
+    d_true = np.linalg.norm(T_true[:3, 3])
+    assert abs(np.linalg.norm(T_new[:3, 3]) - d_true) < abs(np.linalg.norm(T_old[:3, 3]) - d_true) + 0.005
+    # the correction moves only the corners of the sides the camera is beyond (outwards)
+    shift = lip_emitter_corners(T_true, np.asarray(model.emitter_corners, float), gt,
+                                emitter_lip_m_of(catalogue, model_id), CAM800) - gt
+    c_O = invert(T_true)[:3, 3]
+    ec = np.asarray(model.emitter_corners, float)
+    beyond = [bool(np.all(c_O[:2] * np.sign(ec[j, :2]) > np.abs(ec[j, :2]))) for j in range(4)]
+    alone = [bool(np.all(c_O[:2] * np.sign(ec[j, :2]) < np.abs(ec[j, :2]))) for j in range(4)]
+    norms = np.linalg.norm(shift, axis=1)
+    assert all(n > 0.3 for n, b in zip(norms, beyond) if b)       # both sides hidden: the corner moves
+    assert all(n < 1e-9 for n, a in zip(norms, alone) if a)       # no side hidden: it stays
+
+
+def emitter_lip_m_of(catalogue, model_id):
+    from lampflow.stages.candidates import emitter_lip_m
+    return emitter_lip_m(catalogue[model_id])
