@@ -708,6 +708,7 @@ class RefineResult:
     cost: float
     view_id: int
     n_points: int
+    evaluations: int = 0  # residual evaluations (compiled optimizer; scipy: Jacobian evaluations)
 
 
 def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
@@ -803,11 +804,14 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     rounds = 0
     no_r, no_J = np.zeros(0), np.zeros((0, 6))
     last = None  # (P, D, r, J) at the end of the previous round
+    evals = 0
     while total < max_iterations and not (0 < max_rounds <= rounds):
         rounds += 1
         view_id, P, D = point_source(T, max_points=max_points) if presampled else point_source(T)
-        idx = subsample(len(P), max_points)
-        P, D = np.asarray(P, float)[idx], np.asarray(D, float)[idx]
+        P, D = np.asarray(P, float), np.asarray(D, float)
+        if 0 < max_points < len(P):  # (else subsample is every point: no gather, no copy)
+            idx = subsample(len(P), max_points)
+            P, D = P[idx], D[idx]
         n_pts = len(P)
         if n_pts == 0:
             break
@@ -820,7 +824,7 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
             # final residuals and Jacobian are this round's first evaluation
             same = (last is not None and last[0].shape == P.shape and np.array_equal(last[0], P)
                     and np.array_equal(last[1], D))
-            R, t, status, _, njev, c, r_end, J_end = _lm_round(
+            R, t, status, nfev, njev, c, r_end, J_end = _lm_round(
                 tensor.values, float(tensor.x0), float(tensor.y0), tensor.angle_offset,
                 float(tensor.outside_cost), R0, t0, P, Pd, cam, _LOSSES[loss], float(huber_delta),
                 float(min_depth_m), budget, 1e-6, 1e-7, 1e-8, LM_CURVATURE, _X_SCALE, G,
@@ -834,7 +838,9 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
         else:
             T, status, njev, c = _scipy_round(tensor, camera, T, P, D, loss, huber_delta,
                                               min_depth_m, direction_step_m, budget, G)
+            nfev = njev
         total += int(max(njev, 1))
+        evals += int(nfev) - (1 if compiled and same else 0)  # (a reused start is not recomputed)
         cost = float(2 * c / n_pts)
         stopped_on_tolerance = status > 0
         if not stopped_on_tolerance and njev <= 1:
@@ -851,7 +857,7 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
             break
         prev_view = view_id
     return RefineResult(T_C_O=T, iterations=total, converged=converged, cost=cost,
-                        view_id=int(view_id), n_points=int(n_pts))
+                        view_id=int(view_id), n_points=int(n_pts), evaluations=evals)
 
 
 def tilt_prior_matrix(R_W_C: np.ndarray | None, tilt_sigma_deg: float) -> np.ndarray:
@@ -975,6 +981,96 @@ def score_points(gradient: ImageGradient, uv: np.ndarray, theta_dir: np.ndarray,
         s_in[mag <= grad_threshold] = 0.0
         s[inside] = s_in
     return s
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_score_kernel(R, t, P, D, idx, step_m, cam, mag, gx, gy, grad_threshold, offimage, uv, theta):
+    """:func:`project_edges` + :func:`score_points` of the points ``P[idx]`` (dirs ``D[idx]``)
+    in one pass, without gathering them: fills ``uv`` (n,2), ``theta`` (n,) as
+    project_edges does and returns the sum of the per-point scores. Hand-written (issue
+    10): the two numpy/OpenCV passes over a full view (~7·10³ points) were ~1.3 ms per
+    scored model. The magnitude is read as ``cv2.remap`` INTER_LINEAR reads a float32
+    image at float32 coordinates (to an ulp: bilinear in float64, rounded to float32);
+    the gradient at the nearest pixel (half to even, as ``np.rint``), its angle to the
+    edge normal as a normalised cross product (score_points' float32 arctan2 and cos agree
+    to ~1e-7 per point); ``grad_threshold`` compared as a float32 (numpy 2's weak
+    python-float scalar)."""
+    H, W = mag.shape
+    thr = np.float32(grad_threshold)
+    tot = 0.0
+    half_pi = math.pi / 2
+    for j in range(idx.shape[0]):
+        i = idx[j]
+        Y0, Y1, Y2 = _rotate_row(R, P, i)
+        q0 = P[i, 0] + step_m * D[i, 0]
+        q1 = P[i, 1] + step_m * D[i, 1]
+        q2 = P[i, 2] + step_m * D[i, 2]
+        W0 = R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2
+        W1 = R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2
+        W2 = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2
+        u, v = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)[:2]
+        ud, vd = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)[:2]
+        th = math.atan2(vd - v, ud - u)
+        uv[j, 0] = u
+        uv[j, 1] = v
+        theta[j] = th
+        if not (u >= 0 and u <= W - 1 and v >= 0 and v <= H - 1):
+            tot += offimage
+            continue
+        # cv2.remap (OpenCV 5) reads at the float32 coordinates, bilinear, BORDER_REPLICATE;
+        # its float32 result is matched to an ulp (tests/test_d2co.py)
+        uf = float(np.float32(u))
+        vf = float(np.float32(v))
+        sx = int(math.floor(uf))
+        sy = int(math.floor(vf))
+        fx = uf - sx
+        fy = vf - sy
+        x1 = min(sx + 1, W - 1)
+        y1 = min(sy + 1, H - 1)
+        m = np.float32((mag[sy, sx] * (1 - fx) + mag[sy, x1] * fx) * (1 - fy)
+                       + (mag[y1, sx] * (1 - fx) + mag[y1, x1] * fx) * fy)
+        if m <= thr:
+            continue
+        pu = int(np.rint(u))
+        pv = int(np.rint(v))
+        # |cos(g − (θ + π/2))| with g = atan2(g_v, g_u) at the pixel, e = (eu, ev) the projected
+        # edge step (θ = atan2(ev, eu)): |g_u·(−ev) + g_v·eu| / (|g|·|e|) — no arctan2 or cos
+        a = float(gx[pv, pu])
+        b = float(gy[pv, pu])
+        eu = ud - u
+        ev = vd - v
+        ng = math.sqrt(a * a + b * b) * math.sqrt(eu * eu + ev * ev)
+        if ng > 0.0:
+            tot += abs(b * eu - a * ev) / ng
+        else:  # atan2(0, 0) = 0: |cos(θ + π/2)|
+            tot += abs(math.cos(th + half_pi))
+    return tot
+
+
+def project_and_score(gradient: ImageGradient, camera: Camera, T_C_O: np.ndarray, points: np.ndarray,
+                      dirs: np.ndarray, idx: np.ndarray | None = None, *, grad_threshold: float = 0.02,
+                      offimage_score: float = 0.6, direction_step_m: float = 0.01):
+    """``(φ, uv, theta)`` of the points ``points[idx]`` (all with ``idx`` None) at ``T_C_O``:
+    :func:`project_edges` and the mean of :func:`score_points`, in one compiled pass
+    (:func:`_project_score_kernel`; the numpy path for a camera it does not cover).
+    Measured against the two-pass path on every scored model of the demo and lab surveys:
+    the same uv and theta, φ equal to 1e-6 (the float32 arctan2 may differ by an ulp)."""
+    P = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    D = np.ascontiguousarray(dirs, np.float64).reshape(-1, 3)
+    idx = np.arange(len(P)) if idx is None else np.ascontiguousarray(idx, np.int64)
+    n = len(idx)
+    if n == 0:
+        return 0.0, np.zeros((0, 2)), np.zeros(0)
+    if not numba_supported(camera):
+        uv, th = project_edges(camera, T_C_O[:3, :3], T_C_O[:3, 3], P[idx], D[idx], direction_step_m)
+        return float(score_points(gradient, uv, th, grad_threshold=grad_threshold,
+                                  offimage_score=offimage_score).mean()), uv, th
+    uv, th = np.empty((n, 2)), np.empty(n)
+    tot = _project_score_kernel(np.ascontiguousarray(T_C_O[:3, :3], np.float64),
+                                np.ascontiguousarray(T_C_O[:3, 3], np.float64), P, D, idx,
+                                float(direction_step_m), camera_vector(camera), gradient.magnitude,
+                                gradient.gx, gradient.gy, float(grad_threshold), float(offimage_score), uv, th)
+    return tot / n, uv, th
 
 
 def score_pose(gradient: ImageGradient, camera: Camera, T_C_O: np.ndarray,
@@ -1525,7 +1621,11 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
                    segments.angle, tol, float(max_dist_px), float(extend_px), idx)
         A, N = segments.a, segments.n
         if image is not None and rim is not None:
-            on_rim = np.asarray(rim(P), bool)
+            if hasattr(rim, "classify"):  # the lit outline for this camera position (RimMask)
+                on_rim, drop = rim.classify(P, -R.T @ t)
+                idx[drop] = -1
+            else:
+                on_rim = np.asarray(rim(P), bool)
             idx[on_rim] = -1
             ri = np.flatnonzero(on_rim)
             if len(ri):

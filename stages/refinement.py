@@ -38,7 +38,16 @@ D²CO pose is polished on the ROI's LSD segments (tensors stage ``roi_{i}/segmen
 point-to-line residuals of the template points to segments of similar direction within a
 2 px gate, segments along a saturated region (the emitter's glare edge, ≈ 1.5 px outside
 its outline) not matched, and the emitter-outline points matched to the image profile's
-saturation shoulder instead (d2co.saturation_shoulder). The polished pose is kept only
+saturation shoulder instead (d2co.saturation_shoulder). The lit outline is the emitter's
+rim only where the bezel lip (6 mm on model_1/2, 4 mm on model_3/4: the mesh's largest z)
+does not hide it: on the sides the camera is beyond it is the lip's inner bottom edge,
+which then takes the shoulder target, and on the other sides that edge lies outside the lit
+outline and gets no target (``polish_lip``, :meth:`RimMask.classify`). Before, it was matched
+to segments, i.e. to the glare edge: median signed residual −0.7 px at ground-truth poses
+(lab s303 model_1, /tmp/s6c/h/diag.py). With ``polish_max_dist_px`` 2 → 1.5, correct ids
+≤ 5 m (/tmp/s6c/h/replay.py, the recorded D²CO poses polished again): lab s303 3.63 →
+3.04 cm, 2.13 → 1.71°; demo 3.38 → 3.35 cm, 0.98 → 0.88°; lab s505 4.44 → 3.28 cm, 1.13 →
+0.87°. The error left is along the line of sight (lateral 0.2–0.6 cm). The polished pose is kept only
 when its φ is not lower (``polish_max_phi_loss``) and it moves no point by more than
 ``polish_max_step_px``; φ, ``scores`` and the pose are then the polished pose's, while
 identification, coverage and ``id_score`` stay those of the D²CO poses. Measured (same
@@ -56,7 +65,25 @@ about its axis, which the image barely constrains. A frame without a pose gets n
 Emitter term (``emitter_iou_power`` > 0, :func:`emitter_overlap`): each refined model's
 identification score is multiplied by the IoU of its projected emitter with the blob's
 saturated region, to that power: a shorter model fitted on part of a longer lamp's
-outline leaves part of the lit emitter uncovered.
+outline leaves part of the lit emitter uncovered. With ``emitter_region: visible`` (the
+default) that IoU is multiplied by ρ = min(a, o) / max(a, o), where a is the share of the
+model's projected opening through which its own mesh lets the camera see its lit surface
+(:class:`LitRegion`, :func:`visible_lit_mask`: the emitter polygon at the emissive depth
+minus the model's faces in front of it, rasterised at 4×) and o the saturated share of
+that opening in the frame. That is the one image difference between the twins model_1
+and model_4 (same emitter polygon) inside the lit blob: model_4's reflector sits 40 mm up
+a cavity behind 15 transverse louvre blades, so seen at an angle its lit part is a row of
+cells (a ≈ 0.5 at 40°, 0 below ≈ 28° above the emitter plane along the lamp, ≈ 14°
+across), while model_1's flush diffuser stays whole (a ≈ 1 less a 6 mm bezel strip).
+Every model is scored this way. Shares, not the IoU of the predicted cells
+(``emitter_region: mask``): a 1–2 px pose error moves model_4's cells off the lit ones and
+cost the true model_4 the decision in a rendered case (model_4 at 5.5 m, 50° above the
+emitter plane, both seeds: /tmp/s6b/twin_probe.py). ``polygon`` = the old term, ρ = 1: the twins then get the same
+term and φ·F alone decides between them. ``emitter_in_image``: the IoU's union counts only
+the in-frame part of the projected polygon (a lamp cut by the frame border). Measured on
+the same cached candidates (/tmp/s6b/rerun.py; tensors + selection at HEAD params), ids
+≤ 10 m, ≥ 10°, polygon → visible + in_image: lab s303 264 → 267/271, lab s404 (not used by
+the tests) 232/242 → 239/241, demo 270/270 both; poses unchanged; refinement 1.12–1.20×.
 
 The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F, times the emitter
 term); the detection is
@@ -83,6 +110,11 @@ frame by frame on the same cached inputs):
   (:func:`_visible_strided`), template views kept across frames (:func:`template_views`),
   the lamp region's hull from its Akl–Toussaint candidates (:func:`_hull_candidates`).
   These give the same detections bit for bit.
+* φ of a refined model (:func:`self_eval`) in one compiled pass over the view's visible
+  points (``lampflow.d2co.project_and_score``: projection, magnitude, direction, |cos|,
+  no gather), the nearest template view compiled and kept for the pose a round ended at
+  (:func:`_nearest_view`), every model's ``fit`` pose converted with one scipy call
+  (:func:`_poses_tq`). Same ``fit`` JSON and poses; φ equal to 1e-8 (/tmp/s6e/eq.py).
 
 Output ``detections`` (parquet), one row per blob that had at least one selected model
 (docs/CONTRACTS.md §4):
@@ -118,11 +150,12 @@ import numpy as np
 import pandas as pd
 from shapely import contains_xy
 from shapely.geometry import Polygon
+from shapely.geometry import box as shapely_box
 
 from lampflow.artifacts import ArrayTree
 from lampflow.camera import Camera
 from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, SegmentSet,
-                           edge_coverage, polish_pose, project_edges, refine_pose,
+                           edge_coverage, polish_pose, project_and_score, project_edges, refine_pose,
                            region_edge_pixels, score_points, subsample)
 from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_tq, pose_to_row
@@ -178,6 +211,7 @@ class TemplateViews:
             self.emitter = poly if not poly.is_empty else None
         self._dirs = np.ascontiguousarray(self.model["view_dir_O"], float)
         self._ring = _simple_ring(self.emitter) if self.emitter is not None else None
+        self._last_view = None  # (T_C_O bytes, view id) of the last nearest_view call
 
     def view(self, v: int):
         if v not in self._views:
@@ -197,8 +231,17 @@ class TemplateViews:
 
     def nearest_view(self, T_C_O: np.ndarray) -> int:
         """``nearest_views(…, k=1)`` without the sort: the first view of largest cosine
-        (what the stable argsort puts first)."""
-        return int(np.argmax(self._dirs @ camera_dir_O(T_C_O)))
+        (what the stable argsort puts first). The line of sight is not normalised (a
+        positive scale does not move the argmax), and the last pose's answer is kept:
+        the optimizer asks again for the pose a round ended at (issue 10)."""
+        key = T_C_O.tobytes()
+        if self._last_view is not None and self._last_view[0] == key:
+            return self._last_view[1]
+        v = _nearest_view(self._dirs, np.ascontiguousarray(T_C_O, np.float64))
+        if v < 0:  # camera at the lamp origin: camera_dir_O's rotation-only fallback
+            v = int(np.argmax(self._dirs @ camera_dir_O(T_C_O)))
+        self._last_view = (key, v)
+        return v
 
     accepts_max_points = True  # see lampflow.d2co.PointSource
 
@@ -208,6 +251,14 @@ class TemplateViews:
     def __call__(self, T_C_O: np.ndarray, max_points: int = 0):
         """``(view_id, points, dirs)``; with ``max_points`` > 0 only
         ``lampflow.d2co.subsample`` of them (the same points, without copying the rest)."""
+        v, pts, dirs, idx = self.visible(T_C_O, max_points)
+        if idx is None:
+            return v, pts, dirs
+        return v, pts[idx], dirs[idx]
+
+    def visible(self, T_C_O: np.ndarray, max_points: int = 0):
+        """``(view_id, view points, view dirs, idx)``: what :meth:`__call__` returns is
+        ``points[idx], dirs[idx]`` (all of them when ``idx`` is None), without the gather."""
         v = self.nearest_view(T_C_O)
         pts, dirs = self.view(v)
         idx = None
@@ -215,8 +266,7 @@ class TemplateViews:
             c = -T_C_O[:3, :3].T @ T_C_O[:3, 3]
             if self._ring is not None and c[2] > 0:
                 # one compiled pass: the points behind_emitter keeps, then their subsample
-                idx = _visible_strided(pts, self._above(v), c, 1e-3, self._ring, int(max_points))
-                return v, pts[idx], dirs[idx]
+                return v, pts, dirs, _visible_strided(pts, self._above(v), c, 1e-3, self._ring, int(max_points))
             if self._ring is not None:  # the compiled path of behind_emitter, as kept indices
                 idx = _visible_ring(pts, c, 1e-3, self._ring) if c[2] > 0 else None
             else:
@@ -225,9 +275,7 @@ class TemplateViews:
         if 0 < max_points < n:
             sub = subsample(n, max_points)
             idx = sub if idx is None else idx[sub]
-        if idx is None:
-            return v, pts, dirs
-        return v, pts[idx], dirs[idx]
+        return v, pts, dirs, idx
 
 
 _VIEWS: dict = {}  # id(templates) -> (weakref to it, {(model, z_min, emitter): TemplateViews})
@@ -288,6 +336,25 @@ def _simple_ring(poly):
     if getattr(poly, "geom_type", "") != "Polygon" or len(poly.interiors):
         return None
     return np.ascontiguousarray(np.asarray(poly.exterior.coords, float)[:, :2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_view(dirs, T):
+    # argmax over views of dirs · (−Rᵀt) (the unnormalised line of sight, frame O): the
+    # first of the largest, as np.argmax; −1 when the camera sits at the lamp origin.
+    # Hand-written: the numpy version (transpose, two matmuls, argmax) was a third of the
+    # point source's cost per optimizer round.
+    d0 = -(T[0, 0] * T[0, 3] + T[1, 0] * T[1, 3] + T[2, 0] * T[2, 3])
+    d1 = -(T[0, 1] * T[0, 3] + T[1, 1] * T[1, 3] + T[2, 1] * T[2, 3])
+    d2 = -(T[0, 2] * T[0, 3] + T[1, 2] * T[1, 3] + T[2, 2] * T[2, 3])
+    if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
+        return -1
+    best, arg = -np.inf, 0
+    for k in range(dirs.shape[0]):
+        c = dirs[k, 0] * d0 + dirs[k, 1] * d1 + dirs[k, 2] * d2
+        if c > best:
+            best, arg = c, k
+    return arg
 
 
 @numba.njit(cache=True, nogil=True)
@@ -527,17 +594,71 @@ def _roi_segments(blob_id: int, rois: pd.DataFrame, tensors: ArrayTree, params: 
 
 class RimMask:
     """Template points (frame O) on a model's emitter outline: within ``tol_m`` of the
-    emitter polygon's boundary in O's xy and of its plane z = 0."""
+    emitter polygon's boundary in O's xy and of its plane z = 0.
 
-    def __init__(self, emitter_xy: np.ndarray, tol_m: float = 0.003):
+    With ``lip_m`` > 0 (the bezel lip: the mesh's lowest point below the emitter plane,
+    +z), :meth:`classify` also takes the lip's inner bottom edge — the points on the
+    emitter polygon's xy at ``tol_m`` < z ≤ ``lip_m`` + ``tol_m``. On a side the camera is
+    beyond ("near": the side's outward normal points towards the camera), the lip hides
+    the emitter's rim and the lit region ends at that edge, so it gets the saturation
+    shoulder as its target; on the other sides it lies outside the lit outline (the lip's
+    inner wall is between) and gets no target: matched to segments it would take the
+    emitter's glare edge, 0.7–0.8 px outside it (median signed residual at the
+    ground-truth pose, lab seed 303 model_1, /tmp/s6c/h/diag.py)."""
+
+    def __init__(self, emitter_xy: np.ndarray, tol_m: float = 0.003, lip_m: float = 0.0):
         from shapely.geometry import LinearRing
-        self.ring = LinearRing(np.asarray(emitter_xy, float)[:, :2])
+        xy = np.asarray(emitter_xy, float)[:, :2]
+        self.ring = LinearRing(xy)
         self.tol = float(tol_m)
+        self.lip = float(lip_m)
+        self._xy = xy
+        # outward normals of the polygon's sides (either orientation of the corners)
+        e = np.roll(xy, -1, axis=0) - xy
+        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-12)[:, None]
+        area2 = np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
+        self._n = nrm if area2 > 0 else -nrm
 
     def __call__(self, P: np.ndarray) -> np.ndarray:
         from shapely import distance, points
         P = np.asarray(P, float)
         return (np.abs(P[:, 2]) < self.tol) & (distance(self.ring, points(P[:, :2])) < self.tol)
+
+    def classify(self, P: np.ndarray, c_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(target, drop)`` bool masks of ``P`` for a camera at ``c_O`` (frame O):
+        ``target`` — the lit outline's points (rim at z = 0, and the lip's inner bottom
+        edge on near sides), to be matched to the saturation shoulder; ``drop`` — the
+        lip's inner edge on the other sides: no residual."""
+        from shapely import distance, points
+        P = np.asarray(P, float)
+        on_ring = distance(self.ring, points(P[:, :2])) < self.tol
+        rim = on_ring & (np.abs(P[:, 2]) < self.tol)
+        if self.lip <= self.tol:
+            return rim, np.zeros(len(P), bool)
+        lip = on_ring & (P[:, 2] >= self.tol) & (P[:, 2] <= self.lip + self.tol)
+        # the side each lip point is on: the polygon side nearest it
+        a, b = self._xy, np.roll(self._xy, -1, axis=0)
+        ab = b - a
+        q = P[:, None, :2] - a[None]
+        f = np.clip(np.sum(q * ab[None], axis=2) / np.maximum(np.sum(ab * ab, axis=1), 1e-12)[None], 0, 1)
+        d = np.hypot(*(q - f[..., None] * ab[None]).transpose(2, 0, 1))
+        side = np.argmin(d, axis=1)
+        near = np.sum(self._n[side] * (np.asarray(c_O, float)[None, :2] - P[:, :2]), axis=1) > 0
+        return rim | (lip & near), lip & ~near
+
+
+def rim_mask(catalogue, model_id: str, lip: bool = True):
+    """The :class:`RimMask` of a model (``None`` without an emitter polygon); ``lip``: with
+    its bezel lip, the mesh's largest z (below the emitter plane)."""
+    poly = emitter_polygon_O(catalogue, model_id)
+    if poly is None or len(poly) < 3:
+        return None
+    lip_m = 0.0
+    if lip:
+        mesh = getattr(catalogue.models[model_id], "mesh", None)
+        if mesh is not None:
+            lip_m = max(float(np.asarray(mesh.bounds)[1, 2]), 0.0)
+    return RimMask(poly, lip_m=lip_m)
 
 
 def polish_result(m: str, res, segments: SegmentSet | None, views: dict, camera: Camera,
@@ -592,13 +713,19 @@ def refine_with_early_rejection(tensor, camera: Camera, starts: list, views: dic
             r1 = refine_pose(tensor, camera, r0.T_C_O, views[m],
                              **dict(opt, max_iterations=opt["max_iterations"] - r0.iterations))
             r1.iterations += r0.iterations
+            r1.evaluations += r0.evaluations
             kept[m] = r1
     return kept, rejected
 
 
 def self_eval(m: str, res, views: dict, camera: Camera, gradient: ImageGradient, score_opt: dict) -> dict:
     """φ of a refined pose, with the projected points kept for the coverage."""
-    _, pts, dirs = views[m](res.T_C_O)
+    ps = views[m]
+    if hasattr(ps, "visible"):  # one compiled pass over the view's points, no gather (issue 10)
+        _, pts, dirs, idx = ps.visible(res.T_C_O)
+        s, uv, th = project_and_score(gradient, camera, res.T_C_O, pts, dirs, idx, **score_opt)
+        return {"phi": float(s), "res": res, "uv": uv, "th": th}
+    _, pts, dirs = ps(res.T_C_O)
     uv, th = project_edges(camera, res.T_C_O[:3, :3], res.T_C_O[:3, 3], pts, dirs)
     s = float(score_points(gradient, uv, th, **score_opt).mean()) if len(pts) else 0.0
     return {"phi": s, "res": res, "uv": uv, "th": th}
@@ -668,9 +795,134 @@ def _densify(poly: np.ndarray, n: int = 8) -> np.ndarray:
     return np.concatenate([P[i] + s * (P[(i + 1) % len(P)] - P[i]) for i in range(len(P))])
 
 
+class LitRegion:
+    """What of a model's lit surface a camera can see, from the catalogue mesh (frame O).
+
+    The emissive surface is the emitter polygon at the depth ``z_e`` of the first surface a
+    ray going up (−z) through the polygon meets (median over a grid; trimesh's ray caster):
+    the diffuser on the opening (z_e = 0) for models 1–3, the reflector 40 mm up the
+    louvred cavity for model_4 — what the synthetic surveys render lit (lampflow.synth.build
+    does the same). The occluders are the model's own faces in front of that surface
+    (the floor side, z > z_e; faces crossing the plane sliced at it): the bezel (6 mm) of a
+    flush diffuser, the cavity walls (44 mm) and 15 transverse louvre blades of model_4.
+    Seen from below at an angle, the blades and walls hide most of model_4's reflector
+    (cut-off ≈ 28° above the emitter plane along the lamp, ≈ 14° across), while model_1's
+    diffuser stays whole: the one image difference between the twins inside the lit blob.
+    """
+
+    def __init__(self, model, grid: int = 41, inset_m: float = 0.002):
+        import trimesh  # the catalogue's own mesh library
+        corners = np.asarray(model.emitter_corners, float)
+        poly = Polygon(corners[:, :2]).buffer(-inset_m)
+        x0, y0, x1, y1 = poly.bounds
+        X, Y = np.meshgrid(np.linspace(x0, x1, grid), np.linspace(y0, y1, grid))
+        X, Y = X.ravel(), Y.ravel()
+        k = contains_xy(poly, X, Y)
+        zs = model.mesh.bounds[1, 2] + 1.0
+        hit = model.mesh.ray.intersects_location(np.c_[X[k], Y[k], np.full(int(k.sum()), zs)],
+                                                 np.tile([0.0, 0.0, -1.0], (int(k.sum()), 1)),
+                                                 multiple_hits=False)[0]
+        self.z_e = float(np.median(hit[:, 2])) if len(hit) else 0.0
+        self.poly_O = _densify(np.c_[corners[:, :2], np.full(len(corners), self.z_e)])
+        self.open_O = _densify(np.c_[corners[:, :2], np.zeros(len(corners))])
+        V, F = trimesh.intersections.slice_faces_plane(
+            np.asarray(model.mesh.vertices, float), np.asarray(model.mesh.faces),
+            plane_normal=[0.0, 0.0, 1.0], plane_origin=[0.0, 0.0, self.z_e + 2e-4])[:2]
+        tri = V[F]
+        self.normal_O = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        self.centre_O = tri.mean(1)
+        # each triangle as a closed polygon with its long edges densified (≤ 10 cm): the
+        # lens distortion bends a 1.2 m edge by up to a pixel
+        self.outline, pts = [], []
+        for t in tri:
+            ring = []
+            for i in range(3):
+                a, b = t[i], t[(i + 1) % 3]
+                n = max(1, int(np.ceil(np.linalg.norm(b - a) / 0.1)))
+                ring.append(a + (np.arange(n)[:, None] / n) * (b - a))
+            ring = np.concatenate(ring)
+            self.outline.append(slice(sum(len(p) for p in pts), sum(len(p) for p in pts) + len(ring)))
+            pts.append(ring)
+        self.points_O = np.concatenate(pts) if pts else np.zeros((0, 3))
+        self.starts = np.array([o.start for o in self.outline], np.int64)
+
+
+_LIT: dict = {}
+
+
+def lit_region(catalogue, model_id: str) -> LitRegion:
+    """The model's :class:`LitRegion`, built once per catalogue model object."""
+    model = catalogue.models[model_id]
+    hit = _LIT.get(model_id)
+    if hit is None or hit[0] is not model:
+        hit = _LIT[model_id] = (model, LitRegion(model))
+    return hit[1]
+
+
+def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: tuple,
+                     supersample: int = 4, min_depth_m: float = 0.05, want_mask: bool = True):
+    """``(mask, opening, fraction, (x0, y0))`` of the model at pose ``T_C_O``, over the
+    bounding box (clipped to an image of ``shape`` (H, W)) of its projected opening and lit
+    polygon, at offset (x0, y0):
+
+    * ``mask``: the pixels at least half of whose area shows the model's lit surface: its
+      polygon minus every occluder face projected over it (painter's rule: all occluders
+      lie between the lit plane and a camera on the floor side);
+    * ``opening``: the pixels at least half inside the emitter polygon (z = 0, the opening);
+    * ``fraction``: the share of the opening's projected area through which the lit
+      surface is seen (1 for a flush diffuser seen squarely; model_4 at 40° ≈ 0.5).
+
+    ``want_mask`` False: ``mask`` is None (not rasterised down; the fraction needs only counts).
+
+    Rasterised at ``supersample``× (2 mm blades are 0.3 px at 4 m). None when the polygon
+    is behind the camera or outside the image; fraction 0 when its lit side faces away."""
+    R, t = T_C_O[:3, :3], T_C_O[:3, 3]
+    if np.any(lit.poly_O @ R[2] + t[2] <= min_depth_m) or np.any(lit.open_O @ R[2] + t[2] <= min_depth_m):
+        return None
+    uv0, uvo = camera.project(T_C_O, lit.poly_O), camera.project(T_C_O, lit.open_O)
+    H, W = shape[:2]
+    x0, y0 = np.clip(np.floor(np.minimum(uv0.min(0), uvo.min(0))).astype(int), 0, [W, H])
+    x1, y1 = np.clip(np.ceil(np.maximum(uv0.max(0), uvo.max(0))).astype(int) + 1, 0, [W, H])
+    if x1 <= x0 or y1 <= y0:
+        return None
+    S = int(supersample)
+    h, w = y1 - y0, x1 - x0
+
+    def fine(uv):  # pixel coordinates → the fine grid (pixel centres at integers), 4 fractional bits
+        return np.round(((uv - [x0, y0] + 0.5) * S - 0.5) * 16).astype(np.int32)
+
+    def coarse(fine_mask):  # pixels at least half covered: INTER_AREA sums S×S blocks of S²-valued cells
+        return cv2.resize(fine_mask, (w, h), interpolation=cv2.INTER_AREA) >= (S * S + 1) // 2
+
+    op = np.zeros((h * S, w * S), np.uint8)
+    cv2.fillPoly(op, [fine(uvo)], 1, cv2.LINE_8, 4)
+    op *= S * S
+    opening = coarse(op)
+    c_O = -R.T @ t
+    if c_O[2] <= lit.z_e:  # the lit side faces away from the camera
+        return (np.zeros((h, w), bool) if want_mask else None), opening, 0.0, (x0, y0)
+    mk = np.zeros((h * S, w * S), np.uint8)
+    poly = fine(uv0)
+    cv2.fillPoly(mk, [poly], S * S, cv2.LINE_8, 4)
+    lo, hi = poly.min(0), poly.max(0)
+    front = np.einsum("ij,ij->i", lit.normal_O, c_O - lit.centre_O) > 0
+    if front.any():
+        Xc = lit.points_O @ R.T + t
+        if np.all(Xc[:, 2] > min_depth_m):
+            uv = fine(camera.project(T_C_O, lit.points_O))
+            fmax = np.maximum.reduceat(uv, lit.starts, axis=0)
+            fmin = np.minimum.reduceat(uv, lit.starts, axis=0)
+            hit = front & (fmax >= lo).all(1) & (fmin <= hi).all(1)
+            for i in np.flatnonzero(hit):  # one fill per face: cv2.fillPoly's even-odd rule would cancel overlaps
+                cv2.fillPoly(mk, [uv[lit.outline[i]]], 0, cv2.LINE_8, 4)
+    fraction = float(np.count_nonzero(mk)) / max(float(np.count_nonzero(op)), 1.0)
+    return (coarse(mk) if want_mask else None), opening, fraction, (x0, y0)
+
+
 def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T_ref: np.ndarray,
                     ref_model: str, level: float, min_depth_m: float = 0.05,
-                    min_best_iou: float = 0.3) -> dict:
+                    min_best_iou: float = 0.3, visible: bool = False, share_tol: float = 0.1,
+                    in_image: bool = False) -> dict:
     """IoU of each model's projected emitter polygon (at its refined pose, ``poses``) with
     the blob's saturated region: the pixels ≥ ``level`` of the 8-connected components that
     touch the emitter projected at the blob's coarse pose (``T_ref``, model ``ref_model``:
@@ -681,7 +933,19 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
     the scores alone) when there is no saturated pixel there, or when no model reaches
     ``min_best_iou``: the lit region is then not one emitter (glare flooding into a bright
     surround). On the demo and lab surveys the best model's IoU was ≥ 0.75 in every
-    accepted sighting (/tmp/s4e/emit.py)."""
+    accepted sighting (/tmp/s4e/emit.py).
+
+    ``visible`` (True): each IoU is multiplied by ρ = min(1, (min(a, o) + ``share_tol``) /
+    max(a, o)), a = the share of the model's projected opening its own mesh lets the lit
+    surface show through, o = the blob's share of that opening (:func:`visible_lit_mask`);
+    this tells model_1 from model_4. The tolerance absorbs what glare and blur do to a
+    thin occluded strip (a flush diffuser's 6 mm bezel hides ~20 % of the opening at 10°
+    elevation, which the saturated region barely shows); ``min_best_iou`` is tested on the
+    IoU without ρ. ``"mask"``: the IoU of the predicted visible lit mask instead (not shipped:
+    it needs the louvre cells aligned to the pixel). ``in_image``: the union counts only the
+    part of the projected polygon inside the frame (a lamp cut by the frame border is lit
+    only up to it; else the whole model_1 polygon counts and a shorter model_2 fitted on the
+    visible part wins the term)."""
     H, W = frame.shape[:2]
 
     def proj(m, T):
@@ -716,16 +980,42 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
         return {}
     blob = np.isin(lab, touch)
     a_blob = float(blob.sum())
-    out = {}
+    out, raw = {}, {}
+    frame_box = shapely_box(-0.5, -0.5, W - 0.5, H - 0.5)
     for m, T in poses.items():
+        rho = 1.0
+        if visible:  # the part of the model's lit surface its own frame and louvres let through
+            r = visible_lit_mask(camera, T, lit_region(catalogue, m), frame.shape, min_depth_m=min_depth_m,
+                                 want_mask=visible == "mask")
+            if r is None:
+                out[m] = raw[m] = 0.0
+                continue
+            pm, po, frac, (u0, v0) = r
+            a0, b0 = max(u0, x0), max(v0, y0)
+            a1, b1 = min(u0 + po.shape[1], x1), min(v0 + po.shape[0], y1)
+            ov = (slice(b0 - v0, b1 - v0), slice(a0 - u0, a1 - u0)), (slice(b0 - y0, b1 - y0), slice(a0 - x0, a1 - x0))
+            if visible == "mask":  # IoU of the visible lit mask itself
+                inter = float((pm[ov[0]] & blob[ov[1]]).sum()) if a1 > a0 and b1 > b0 else 0.0
+                out[m] = raw[m] = inter / max(float(pm.sum()) + a_blob - inter, 1.0)
+                continue
+            # the saturated share of the opening against the predicted lit share: cell for
+            # cell alignment of model_4's louvres would make a 1-2 px pose error cost as much
+            # as the wrong twin
+            obs = float((po[ov[0]] & blob[ov[1]]).sum()) / max(float(po.sum()), 1.0) if a1 > a0 and b1 > b0 else 0.0
+            rho = min(1.0, (min(frac, obs) + share_tol) / max(frac, obs)) if max(frac, obs) > 0 else 1.0
         uv = proj(m, T)
         if uv is None:
-            out[m] = 0.0
+            out[m] = raw[m] = 0.0
             continue
         inter = float((mask(uv) & blob).sum())
-        area = abs(cv2.contourArea(uv.astype(np.float32)))
-        out[m] = inter / max(area + a_blob - inter, 1.0)
-    return out if out and max(out.values()) >= min_best_iou else {}
+        if in_image:  # the part of the emitter beyond the frame border cannot be lit in it
+            area = float(Polygon(uv).buffer(0).intersection(frame_box).area)
+        else:
+            area = abs(cv2.contourArea(uv.astype(np.float32)))
+        raw[m] = inter / max(area + a_blob - inter, 1.0)
+        out[m] = rho * raw[m]
+    # the "one emitter" test is on the polygon IoU: a louvred lamp's cells must not switch it off
+    return out if raw and max(raw.values()) >= min_best_iou else {}
 
 
 def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalogue, T_ref: np.ndarray,
@@ -737,7 +1027,11 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
         return
     iou = emitter_overlap(frame, camera, {m: v["res"].T_C_O for m, v in results.items()}, catalogue,
                           T_ref, ref_model, float(params.get("emitter_level", 230.0)),
-                          min_best_iou=float(params.get("emitter_min_iou", 0.3)))
+                          min_best_iou=float(params.get("emitter_min_iou", 0.3)),
+                          visible={"polygon": False, "visible": True, "mask": "mask"}[
+                              str(params.get("emitter_region", EMITTER_REGION))],
+                          share_tol=float(params.get("emitter_share_tol", EMITTER_SHARE_TOL)),
+                          in_image=bool(params.get("emitter_in_image", EMITTER_IN_IMAGE)))
     for m, v in results.items():
         v["e"] = iou.get(m, float("nan"))
         if iou:
@@ -745,6 +1039,20 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
 
 
 EMITTER_IOU_POWER = 2.0  # shipped default of emitter_iou_power (pipeline.yaml)
+EMITTER_REGION = "visible"  # shipped default of emitter_region (pipeline.yaml): visible | polygon | mask
+EMITTER_SHARE_TOL = 0.1  # shipped default of emitter_share_tol (pipeline.yaml)
+EMITTER_IN_IMAGE = True  # shipped default of emitter_in_image (pipeline.yaml)
+
+
+def _poses_tq(Ts: list) -> np.ndarray:
+    """``lampflow.transforms.pose_to_tq`` of several 4×4 poses, (N, 7), with one
+    ``Rotation.from_matrix`` call (bit-identical: scipy treats each matrix of a stack
+    alike); one call per pose cost ~0.1 ms each, 3 % of the stage (issue 10)."""
+    from scipy.spatial.transform import Rotation
+    Ts = np.asarray(Ts, float).reshape(-1, 4, 4)
+    q = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()
+    q[q[:, 3] < 0] *= -1  # qw >= 0, as pose_to_tq
+    return np.concatenate([Ts[:, :3, 3], q], axis=1)
 
 
 def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame,
@@ -870,9 +1178,8 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         segs = _roi_segments(int(blob_id), rois, tensors, params, roi_tensors) if polish != "none" else None
         if polish != "none" and catalogue is not None:
             for m in results:
-                poly = emitter_polygon_O(catalogue, m)
-                if "_rim_" + m not in roi_tensors and poly is not None and len(poly) >= 3:
-                    roi_tensors["_rim_" + m] = RimMask(poly)
+                if "_rim_" + m not in roi_tensors:
+                    roi_tensors["_rim_" + m] = rim_mask(catalogue, m, bool(params.get("polish_lip", True)))
         rim_of = (lambda m: roi_tensors.get("_rim_" + m))
         loss_max = float(params.get("polish_max_phi_loss", 0.0))
         if polish == "all" and first is opt:
@@ -904,9 +1211,12 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 results[best] = {**results[best], "phi": pol["phi"], "res": pol["res"]}
         b = results[best]
         s, res, cov = b["phi"], b["res"], b["cov"]
+        # the winner's row and every refined model's fit pose: pose_to_tq of each, in one scipy call
+        tq = _poses_tq([res.T_C_O] + [v["res"].T_C_O for v in results.values()] + [r.T_C_O for r in rejected.values()])
+        fit_tq = dict(zip([*results, *rejected], tq[1:]))
         accepted = (s >= float(params["score_threshold"])
                     and cov.f >= float(params.get("coverage_threshold", 0.0)))
-        rows.append({**base, "model_id": best, **pose_to_row(res.T_C_O), "score": float(s),
+        rows.append({**base, "model_id": best, **{c: float(x) for c, x in zip(POSE_COLUMNS, tq[0])}, "score": float(s),
                      "iterations": int(res.iterations), "converged": bool(res.converged),
                      "accepted": bool(accepted),
                      "reason": "" if accepted else "score_below_threshold",
@@ -918,10 +1228,10 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                                             "r": round(v["cov"].recall, 4), "f": round(v["cov"].f, 4),
                                             "id": round(v["id"], 4), "it": int(v["res"].iterations),
                                             **({"e": round(float(v["e"]), 4)} if np.isfinite(v.get("e", np.nan)) else {}),
-                                            "pose": [round(float(x), 5) for x in pose_to_row(v["res"].T_C_O).values()]}
+                                            "pose": [round(float(x), 5) for x in fit_tq[m]]}
                                         for m, v in results.items()}
                                      | {m: {"rejected": True, "it": int(r.iterations), "cost": round(float(r.cost), 4),
-                                            "pose": [round(float(x), 5) for x in pose_to_row(r.T_C_O).values()]}
+                                            "pose": [round(float(x), 5) for x in fit_tq[m]]}
                                         for m, r in rejected.items()})})
     df = pd.DataFrame(rows)
     df.insert(0, "det_id", np.arange(len(df), dtype=np.int64))

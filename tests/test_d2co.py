@@ -16,8 +16,8 @@ from lampflow import chamfer
 from lampflow.camera import Camera
 from lampflow.d2co import (DistanceTensor, EdgeMap, ImageGradient, SegmentSet, _associate,
                            _edge_coverage_dt, _project_compiled, _project_local, edge_coverage,
-                           polish_pose, project_edges, refine_pose, region_edge_pixels,
-                           saturation_shoulder, score_points, score_pose)
+                           polish_pose, project_and_score, project_edges, refine_pose,
+                           region_edge_pixels, saturation_shoulder, score_points, score_pose)
 from lampflow.transforms import make_pose, rotation_angle_deg
 
 CAM = Camera(K=np.array([[620.0, 0, 400], [0, 620.0, 300], [0, 0, 1]]), width=800, height=600,
@@ -291,6 +291,32 @@ def test_score_true_pose_beats_wrong_model_and_wrong_pose():
     assert score_pose(grad, CAM, res.T_C_O, Pw, Dw) < s_true - 0.2
 
 
+def test_compiled_scoring_pass_equals_project_edges_and_score_points():
+    # the one-pass φ (stages/refinement.py self_eval) against the two-pass numpy/OpenCV path,
+    # on a rendered frame, at poses on, near and off the lamp, part of it off the image
+    T = true_pose()
+    img = draw_frame(T)
+    grad = ImageGradient.from_image(img)
+    P, D = lamp_edges()
+    rng = np.random.default_rng(3)
+    idx = np.sort(rng.choice(len(P), len(P) // 2, replace=False))
+    T_edge = T.copy()
+    T_edge[:3, 3] += [1.2, 0.0, 0.0]  # lamp partly beyond the right border
+    for Tq in (T, perturb(T, rng, 1.0, 0.01), perturb(T, rng, 4.0, 0.05), T_edge):
+        for sel in (None, idx):
+            Ps, Ds = (P, D) if sel is None else (P[sel], D[sel])
+            uv, th = project_edges(CAM, Tq[:3, :3], Tq[:3, 3], Ps, Ds)
+            s_ref = score_points(grad, uv, th, grad_threshold=0.02, offimage_score=0.6)
+            phi, uv2, th2 = project_and_score(grad, CAM, Tq, P, D, sel, grad_threshold=0.02,
+                                              offimage_score=0.6)
+            np.testing.assert_array_equal(uv2, uv)
+            np.testing.assert_array_equal(th2, th)
+            assert phi == pytest.approx(float(s_ref.mean()), abs=1e-6)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= CAM.width - 1)
+    assert 0 < inside.sum() < len(uv)  # the last pose did put points off the image
+    assert project_and_score(grad, CAM, T, P[:0], D[:0])[0] == 0.0
+
+
 def test_score_rules_offimage_and_flat_regions():
     img = np.full((100, 120), 128, np.uint8)
     img[:, 60:] = 200  # one vertical edge at u ≈ 59.5
@@ -529,3 +555,71 @@ def test_level_mounting_prior_in_the_polish():
         t_free, t_prior = world_tilt_deg(free.T_C_O, R_W_C), world_tilt_deg(prior.T_C_O, R_W_C)
         assert t_prior < 0.6 * t_free and t_prior < 0.6, (shoulder, t_free, t_prior)
         assert np.linalg.norm(prior.T_C_O[:3, 3] - T[:3, 3]) < 0.025
+
+
+def draw_lipped_frame(T_C_O, emitter, housing, lip_m, seed=0, ss=8, emitter_radiance=7.0):
+    """As :func:`draw_saturated_frame`, for a lamp whose emitter (z = 0) sits ``lip_m`` above
+    the bottom of its bezel (z = +lip_m, towards the camera; the catalogue's model_1/2 have
+    a 6 mm lip): the lit region is the emitter seen through the bezel's opening, the
+    projected emitter ∩ the projected opening, so on the sides the camera is beyond the
+    lip hides the emitter's rim."""
+    from shapely.geometry import Polygon
+    from lampflow.synth.effects import bloom, sensor
+    big = np.full((CAM.height * ss, CAM.width * ss), 150 / 255, np.float32)
+
+    def quad(size, z):
+        p, _ = rect_edges(*size, step=0.005)
+        return (CAM.project(T_C_O, p + [0.0, 0.0, z]) + 0.5) * ss - 0.5
+
+    def fill(uv, value):
+        cv2.fillPoly(big, [np.round(uv * 16).astype(np.int32)], float(value), cv2.LINE_8, 4)
+
+    fill(quad(housing, lip_m), 60 / 255)
+    lit = Polygon(quad(emitter, 0.0)).intersection(Polygon(quad(emitter, lip_m)))
+    fill(np.asarray(lit.exterior.coords), emitter_radiance)
+    rad = cv2.resize(big, (CAM.width, CAM.height), interpolation=cv2.INTER_AREA)
+    return sensor(bloom(rad), np.random.default_rng(seed))
+
+
+def test_polish_takes_the_lip_edge_as_the_lit_outline():
+    """A model_1-sized lamp with a 6 mm bezel lip, saturated with glare, polished from its
+    true pose: the lip's inner bottom edge bounds the lit region on the sides the camera
+    is beyond, and lies outside the lit outline on the others. Matched to segments there
+    (``RimMask`` without the lip: the old polish) it takes the glare edge and pulls the lamp
+    bigger, i.e. nearer; as the lit outline (saturation shoulder) on near sides and with no
+    target on the others (``lip_m``), the depth error is smaller for every pose. Measured:
+    depth error −1.1 … −3.9 cm without, +0.2 … −2.4 cm with (median |.| 1.67 → 0.82 cm)."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+    from lampflow.stages.refinement import RimMask
+    EM, HO, LIP = (1.23, 0.16), (1.27, 0.20), 0.006
+    corners = np.c_[np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * np.array(EM) / 2, np.zeros(4)]
+    err = {0.0: [], LIP: []}
+    for seed in range(4):
+        T = true_pose(yaw_deg=15 + 25 * seed, tilt_deg=40 + 5 * seed, t=(0.2, -0.1, 2.4 + 0.3 * seed))
+        img = draw_lipped_frame(T, EM, HO, LIP, seed=seed)
+        pr, dr = rect_edges(*EM)
+        ph, dh = rect_edges(*HO)
+        # the template: the rim (z = 0) where the lip does not hide it, the lip's inner and
+        # outer bottom edges (z = +lip)
+        vis = contains_xy(Polygon(CAM.project(T, pr + [0, 0, LIP])).buffer(0.3), *CAM.project(T, pr).T)
+        P = np.concatenate([pr[vis], pr + [0, 0, LIP], ph + [0, 0, LIP]])
+        D = np.concatenate([dr[vis], dr, dh])
+        uv = CAM.project(T, P)
+        (x0, y0), (x1, y1) = np.floor(uv.min(0) - 40).astype(int), np.ceil(uv.max(0) + 40).astype(int)
+        tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+        segs = SegmentSet.from_array(tens.segments, offset_px=0.125)
+        segs = segs.subset(segs.bright_side(img) < 240)  # the glare edge is not matched
+        src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+        for lip in err:
+            rim = RimMask(corners, lip_m=lip)
+            pol = polish_pose(segs, CAM, T, src, max_points=300, image=img, rim=rim, max_step_px=4.0)
+            assert pol.n_associated >= 100
+            err[lip].append(np.linalg.norm(pol.T_C_O[:3, 3]) - np.linalg.norm(T[:3, 3]))
+    old, new = np.abs(err[0.0]), np.abs(err[LIP])
+    assert np.all(new < old), (err)
+    assert np.median(new) < 0.6 * np.median(old) and np.median(new) < 0.012, err
+    # without a lip the classification is the plain rim mask, nothing dropped
+    m = RimMask(corners)
+    target, drop = m.classify(P, np.array([0.0, 0.0, 3.0]))
+    assert np.array_equal(target, m(P)) and not drop.any()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -51,7 +52,6 @@ def lamp_pose(yaw_deg, tilt_deg, t):
 
 
 def render_lamp(model, T_C_O, seed=0):
-    import pyrender
     import trimesh
     mesh = model.mesh.copy()
     n, c = mesh.face_normals, mesh.triangles_center
@@ -63,14 +63,21 @@ def render_lamp(model, T_C_O, seed=0):
     grey[emitter] = 255
     mesh.visual = trimesh.visual.ColorVisuals(
         mesh, face_colors=np.c_[grey, grey, grey, np.full(len(grey), 255)].astype(np.uint8))
-    zc = mesh.bounds[0, 2] - 0.05
+    return render_under_ceiling([mesh], T_C_O, seed)
+
+
+def render_under_ceiling(parts, T_C_O, seed):
+    """Flat-shaded render of ``parts`` (the first: the lamp body) below a grey ceiling, with noise."""
+    import pyrender
+    import trimesh
+    zc = parts[0].bounds[0, 2] - 0.05
     ceiling = trimesh.Trimesh(vertices=[[-4, -4, zc], [4, -4, zc], [4, 4, zc], [-4, 4, zc]],
                               faces=[[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]])
     ceiling.visual = trimesh.visual.ColorVisuals(
         ceiling, face_colors=np.tile([125, 125, 125, 255], (4, 1)).astype(np.uint8))
     scene = pyrender.Scene(ambient_light=np.ones(3))
-    scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
-    scene.add(pyrender.Mesh.from_trimesh(ceiling, smooth=False))
+    for part in (*parts, ceiling):
+        scene.add(pyrender.Mesh.from_trimesh(part, smooth=False))
     color, _ = rendering.render(scene, CAM, invert(T_C_O), flags=pyrender.RenderFlags.FLAT)
     img = color[..., 0].astype(float)
     img += np.random.default_rng(seed).normal(0, 1.5, img.shape)
@@ -113,8 +120,8 @@ def perturb(T, rng, rot_deg=1.5, trans_m=0.02):
     return Tp
 
 
-def frame_inputs(model, T, db, rng, seed):
-    img = render_lamp(model, T, seed)
+def frame_inputs(model, T, db, rng, seed, img=None):
+    img = render_lamp(model, T, seed) if img is None else img
     uv = CAM.project(T, np.asarray(db[f"models/{model.id}/bbox_extent_O"], float))
     x0, y0 = np.floor(uv.min(0) - 30).astype(int)
     x1, y1 = np.ceil(uv.max(0) + 30).astype(int)
@@ -129,6 +136,37 @@ def frame_inputs(model, T, db, rng, seed):
                      "cost": 0.10 + 0.01 * rank, "du_px": 0.0, "dv_px": 0.0,
                      **pose_to_row(perturb(T, rng)), "rank": rank, "chosen": rank == 0})
     return img, tensors, rois, pd.DataFrame(rows)
+
+
+def render_lit_lamp(model, T_C_O, seed=0):
+    """As :func:`render_lamp`, but the lit surface is the one the synthetic surveys light
+    (lampflow.synth.build): the emitter polygon at the emissive depth — model_1's diffuser
+    on the opening, model_4's reflector 40 mm up its louvred cavity, so that its own
+    blades and frame walls hide part of it as in a survey frame."""
+    import trimesh
+    from lampflow.synth.build import _housing_parts
+    mesh, _, _, z_e = _housing_parts(model)  # the body without suspension and emissive faces
+    n = mesh.face_normals
+    grey = np.clip((0.45 + 0.25 * np.clip(n[:, 2], 0, 1) + 0.2 * n[:, 0] + 0.1 * n[:, 1]) * 255, 0, 255)
+    mesh.visual = trimesh.visual.ColorVisuals(
+        mesh, face_colors=np.c_[grey, grey, grey, np.full(len(grey), 255)].astype(np.uint8))
+    e = np.c_[np.asarray(model.emitter_corners)[:, :2], np.full(len(model.emitter_corners), z_e)]
+    lit = trimesh.Trimesh(vertices=e, faces=[[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], process=False)
+    lit.visual = trimesh.visual.ColorVisuals(lit, face_colors=np.tile([255, 255, 255, 255], (4, 1)).astype(np.uint8))
+    return render_under_ceiling([mesh, lit], T_C_O, seed)
+
+
+def twin_inputs(model, T, db, rng, seed):
+    """:func:`frame_inputs` on :func:`render_lit_lamp`'s frame, with the twins model_1 and
+    model_4 given the same start (one perturbed PnP pose: their emitters are identical, so
+    the candidates stage solves the same pose for both) and the wrong twin ranked first."""
+    img = render_lit_lamp(model, T, seed)
+    _, tensors, rois, sel = frame_inputs(model, T, db, rng, seed, img=img)
+    T0 = perturb(T, rng)
+    sel[list(pose_to_row(T0))] = list(pose_to_row(T0).values())
+    sel["rank"] = sel["rank"].max() - sel["rank"]
+    sel["chosen"] = sel["rank"] == 0
+    return img, tensors, rois, sel
 
 
 # (A third case, model_4 at 3.5 m / 35° tilt / yaw 70° started 2 cm off, did not converge
@@ -288,6 +326,14 @@ def test_point_source_fast_paths_give_the_same_points(catalogue, db):
             keep = np.flatnonzero(~ref)
             np.testing.assert_array_equal(P_all, P[keep])
             np.testing.assert_array_equal(P_sub, P[keep[subsample(len(keep), 300)]])
+            # the compiled nearest view (no cached answer) is templatedb's, and visible() is
+            # __call__'s answer without the gather
+            tv._last_view = None
+            assert tv.nearest_view(T) == v == int(nearest_views(db.subtree(f"models/{m}"), T)[0][0])
+            v3, P3, D3, i3 = tv.visible(T)
+            assert v3 == v
+            np.testing.assert_array_equal(P3[i3], P_all)
+            np.testing.assert_array_equal(D3[i3], D_all)
     assert n_hidden > 1000
 
 
@@ -461,3 +507,40 @@ def test_emitter_overlap_sees_a_shorter_model_fitted_inside_the_lamp(catalogue, 
     assert iou["model_2"] < 0.8 * iou["model_1"], iou
     assert iou["model_4"] == pytest.approx(iou["model_1"]), iou
     assert emitter_overlap(np.full_like(img, 120), CAM, {"model_1": T}, catalogue, T_ref, "model_1", 230.0) == {}
+
+
+# model_1 / model_4 (identical emitters) rendered in one pose, 6 m, 38° above the emitter
+# plane, seen 40° off the lamp's long axis: both twins start from the same pose. Here the
+# old term (emitter_region: polygon) identified the model_4 lamp as model_1
+# (/tmp/s6b/twin_probe.py: id 0.0654 vs 0.0649)
+TWIN_POSE = (40.0, 52.0, (-0.2, 0.1, 6.0))
+
+
+@pytest.fixture(scope="module")
+def twin_db(catalogue):
+    return templates_near(catalogue, [lamp_pose(*TWIN_POSE)])
+
+
+@pytest.mark.parametrize("model_id", MODELS)
+def test_twins_rendered_in_the_same_pose_are_told_apart_by_their_lit_region(catalogue, twin_db, model_id):
+    """model_4 differs from model_1 only in frame/housing and louvres. Its lit reflector sits
+    40 mm up the cavity behind 15 transverse blades: seen at 38° it shows as a row of lit
+    cells, model_1's diffuser as one whole rectangle. The emitter term (``emitter_region:
+    visible``) predicts, through each model's own mesh, the share of its opening through
+    which the lit surface shows and compares it with the saturated share, so the twin whose
+    prediction matches the frame must win — from the same start, with the wrong twin ranked
+    first by FDCM. (With ``emitter_region: polygon``, the old term, both twins get the same
+    polygon: their e are within 11 % of each other and the model_4 lamp goes to model_1.)"""
+    T = lamp_pose(*TWIN_POSE)
+    img, tensors, rois, sel = twin_inputs(catalogue.models[model_id], T, twin_db, np.random.default_rng(1), 1)
+    assert sel.loc[sel["chosen"], "model_id"].iloc[0] != model_id
+    d = refine_detections(img, CAM, sel, tensors, rois, twin_db, catalogue, params=PARAMS)["detections"].iloc[0]
+    fit = json.loads(d["fit"])
+    other = next(m for m in MODELS if m != model_id)
+    assert d["model_id"] == model_id, fit
+    # the lit-region evidence itself (old term: the twins' e within 11 % of each other here)
+    assert fit[model_id]["e"] > max(1.5 * fit[other]["e"], fit[other]["e"] + 0.1), fit
+    # the louvres really are in the frame: model_4's saturated blob is cut into cells
+    lit = (img >= 230).astype(np.uint8)
+    n_parts = cv2.connectedComponents(lit, connectivity=8)[0] - 1
+    assert (n_parts >= 8) == (model_id == "model_4"), n_parts
