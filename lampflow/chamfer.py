@@ -533,6 +533,40 @@ def _shift_costs_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, shifts, x_m
             out[t, j] = cost[t, j] / (length[t, j] * truncate) if length[t, j] > 0 else np.nan
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rounded_segment(segs, k, ox, oy, xm, h, w):
+    """Segment ``k`` along its bin's major axis in tensor px (origin ``ox, oy``), ends ordered:
+    its rounded first / last major coordinates and first minor one, and the major / minor
+    axis sizes (the shift kernels' common start)."""
+    if xm:
+        ma, na, mb = segs[k, 0] - ox, segs[k, 1] - oy, segs[k, 2] - ox
+        if mb < ma:
+            ma, na, mb = mb, segs[k, 3] - oy, ma
+        size_m, size_n = w, h
+    else:
+        ma, na, mb = segs[k, 1] - oy, segs[k, 0] - ox, segs[k, 3] - oy
+        if mb < ma:
+            ma, na, mb = mb, segs[k, 2] - ox, ma
+        size_m, size_n = h, w
+    return int(math.floor(ma + 0.5)), int(math.floor(na + 0.5)), int(math.floor(mb + 0.5)), size_m, size_n
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _in_tensor_run(offsets, i, s, m0, m1, n0, size_m, size_n):
+    """The rasterized line of bin ``i`` through major ``m0`` / minor ``n0``: its minor base
+    (minor = base + offsets[i, m]) and the run ``lo … hi`` of major coordinates in
+    (m0, m1] whose pixels are inside the tensor (``hi < lo``: none)."""
+    o0 = offsets[i, m0] if 0 <= m0 < size_m else _offset(s, m0)
+    base = n0 - o0
+    lo = max(m0 + 1, 0)
+    hi = min(m1, size_m - 1)
+    while lo <= hi and not (0 <= base + offsets[i, lo] < size_n):
+        lo += 1
+    while hi >= lo and not (0 <= base + offsets[i, hi] < size_n):
+        hi -= 1
+    return base, lo, hi
+
+
 @numba.njit(cache=True, nogil=True)
 def _shift_costs_int_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, ishifts, x_major, slope,
                             offsets, truncate, out):
@@ -550,19 +584,7 @@ def _shift_costs_int_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, ishifts
         t = trial[k]
         i = bins[k]
         xm, s = x_major[i], slope[i]
-        if xm:
-            ma, na, mb = segs[k, 0] - ox, segs[k, 1] - oy, segs[k, 2] - ox
-            if mb < ma:
-                ma, na, mb = mb, segs[k, 3] - oy, ma
-            size_m, size_n = w, h
-        else:
-            ma, na, mb = segs[k, 1] - oy, segs[k, 0] - ox, segs[k, 3] - oy
-            if mb < ma:
-                ma, na, mb = mb, segs[k, 2] - ox, ma
-            size_m, size_n = h, w
-        m0u = int(math.floor(ma + 0.5))
-        n0u = int(math.floor(na + 0.5))
-        m1u = int(math.floor(mb + 0.5))
+        m0u, n0u, m1u, size_m, size_n = _rounded_segment(segs, k, ox, oy, xm, h, w)
         arc = math.sqrt(1.0 + s * s)
         npix = m1u - m0u
         for j in range(K):
@@ -570,16 +592,7 @@ def _shift_costs_int_kernel(idt3, ox, oy, segs, bins, trial, order, n_t, ishifts
             length[t, j] += npix * arc
             if npix <= 0:
                 continue
-            m0 = m0u + dm
-            m1 = m1u + dm
-            o0 = offsets[i, m0] if 0 <= m0 < size_m else _offset(s, m0)
-            base = n0u + dn - o0
-            lo = max(m0 + 1, 0)
-            hi = min(m1, size_m - 1)
-            while lo <= hi and not (0 <= base + offsets[i, lo] < size_n):
-                lo += 1
-            while hi >= lo and not (0 <= base + offsets[i, hi] < size_n):
-                hi -= 1
+            base, lo, hi = _in_tensor_run(offsets, i, s, m0u + dm, m1u + dm, n0u + dn, size_m, size_n)
             if hi < lo:
                 cost[t, j] += npix * truncate * arc
                 continue
@@ -1441,19 +1454,7 @@ def _shift_costs_dt3_kernel(bits, table, ox, oy, segs, bins, trial, order, n_t, 
         t = trial[k]
         i = bins[k]
         xm, s = x_major[i], slope[i]
-        if xm:
-            ma, na, mb = segs[k, 0] - ox, segs[k, 1] - oy, segs[k, 2] - ox
-            if mb < ma:
-                ma, na, mb = mb, segs[k, 3] - oy, ma
-            size_m, size_n = w, h
-        else:
-            ma, na, mb = segs[k, 1] - oy, segs[k, 0] - ox, segs[k, 3] - oy
-            if mb < ma:
-                ma, na, mb = mb, segs[k, 2] - ox, ma
-            size_m, size_n = h, w
-        m0u = int(math.floor(ma + 0.5))
-        n0u = int(math.floor(na + 0.5))
-        m1u = int(math.floor(mb + 0.5))
+        m0u, n0u, m1u, size_m, size_n = _rounded_segment(segs, k, ox, oy, xm, h, w)
         arc = math.sqrt(1.0 + s * s)
         npix = m1u - m0u
         for j in range(K):
@@ -1461,16 +1462,7 @@ def _shift_costs_dt3_kernel(bits, table, ox, oy, segs, bins, trial, order, n_t, 
             length[t, j] += npix * arc
             if npix <= 0:
                 continue
-            m0 = m0u + dm
-            m1 = m1u + dm
-            o0 = offsets[i, m0] if 0 <= m0 < size_m else _offset(s, m0)
-            base = n0u + dn - o0
-            lo = max(m0 + 1, 0)
-            hi = min(m1, size_m - 1)
-            while lo <= hi and not (0 <= base + offsets[i, lo] < size_n):
-                lo += 1
-            while hi >= lo and not (0 <= base + offsets[i, hi] < size_n):
-                hi -= 1
+            base, lo, hi = _in_tensor_run(offsets, i, s, m0u + dm, m1u + dm, n0u + dn, size_m, size_n)
             if hi < lo:
                 cost[t, j] += npix * truncate * arc
                 continue
