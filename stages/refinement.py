@@ -65,8 +65,8 @@ about its axis, which the image barely constrains. A frame without a pose gets n
 Emitter term (``emitter_iou_power`` > 0, :func:`emitter_overlap`): each refined model's
 identification score is multiplied by the IoU of its projected emitter with the blob's
 saturated region, to that power: a shorter model fitted on part of a longer lamp's
-outline leaves part of the lit emitter uncovered. With ``emitter_region: visible`` (the
-default) that IoU is multiplied by ρ = min(a, o) / max(a, o), where a is the share of the
+outline leaves part of the lit emitter uncovered. With ``emitter_region: visible`` (an
+option; the default is ``polygon``, see the end of this paragraph) that IoU is multiplied by ρ = min(a, o) / max(a, o), where a is the share of the
 model's projected opening through which its own mesh lets the camera see its lit surface
 (:class:`LitRegion`, :func:`visible_lit_mask`: the emitter polygon at the emissive depth
 minus the model's faces in front of it, rasterised at 4×) and o the saturated share of
@@ -84,6 +84,11 @@ the in-frame part of the projected polygon (a lamp cut by the frame border). Mea
 the same cached candidates (/tmp/s6b/rerun.py; tensors + selection at HEAD params), ids
 ≤ 10 m, ≥ 10°, polygon → visible + in_image: lab s303 264 → 267/271, lab s404 (not used by
 the tests) 232/242 → 239/241, demo 270/270 both; poses unchanged; refinement 1.12–1.20×.
+It is off by default because on the one survey that sees model_4 lamps lit, 500 frames (stride
+40) of the 20,000-frame demo route, it lost them: ids 252/324 → 225/309, model_4 30/97 → 3/82
+(``lampflow run`` with each setting), there where the ground truth has ≥ 90 % of their lit
+surface visible — its predicted model_4 lit share is too low for some views (not yet
+understood; the blades' cut-off differs along and across the lamp).
 
 The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F, times the emitter
 term); the detection is
@@ -1039,7 +1044,7 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
 
 
 EMITTER_IOU_POWER = 2.0  # shipped default of emitter_iou_power (pipeline.yaml)
-EMITTER_REGION = "visible"  # shipped default of emitter_region (pipeline.yaml): visible | polygon | mask
+EMITTER_REGION = "polygon"  # shipped default of emitter_region (pipeline.yaml): visible | polygon | mask
 EMITTER_SHARE_TOL = 0.1  # shipped default of emitter_share_tol (pipeline.yaml)
 EMITTER_IN_IMAGE = True  # shipped default of emitter_in_image (pipeline.yaml)
 

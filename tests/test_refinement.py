@@ -534,7 +534,8 @@ def test_twins_rendered_in_the_same_pose_are_told_apart_by_their_lit_region(cata
     T = lamp_pose(*TWIN_POSE)
     img, tensors, rois, sel = twin_inputs(catalogue.models[model_id], T, twin_db, np.random.default_rng(1), 1)
     assert sel.loc[sel["chosen"], "model_id"].iloc[0] != model_id
-    d = refine_detections(img, CAM, sel, tensors, rois, twin_db, catalogue, params=PARAMS)["detections"].iloc[0]
+    params = {**PARAMS, "emitter_region": "visible"}    # the option under test (shipped default: polygon)
+    d = refine_detections(img, CAM, sel, tensors, rois, twin_db, catalogue, params=params)["detections"].iloc[0]
     fit = json.loads(d["fit"])
     other = next(m for m in MODELS if m != model_id)
     assert d["model_id"] == model_id, fit
