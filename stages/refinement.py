@@ -75,9 +75,9 @@ and model_4 (same emitter polygon) inside the lit blob: model_4's reflector sits
 a cavity behind 15 transverse louvre blades, so seen at an angle its lit part is a row of
 cells (a ≈ 0.5 at 40°, 0 below ≈ 28° above the emitter plane along the lamp, ≈ 14°
 across), while model_1's flush diffuser stays whole (a ≈ 1 less a 6 mm bezel strip).
-Every model is scored this way. Shares, not the IoU of the predicted cells
-(``emitter_region: mask``): a 1–2 px pose error moves model_4's cells off the lit ones and
-cost the true model_4 the decision in a rendered case (model_4 at 5.5 m, 50° above the
+Every model is scored this way. Shares, not the IoU of the predicted cells (tried and
+removed): a 1–2 px pose error moves model_4's cells off the lit ones and cost the true
+model_4 the decision in a rendered case (model_4 at 5.5 m, 50° above the
 emitter plane, both seeds: /tmp/s6b/twin_probe.py). ``polygon`` = the old term, ρ = 1: the twins then get the same
 term and φ·F alone decides between them. ``emitter_in_image``: the IoU's union counts only
 the in-frame part of the projected polygon (a lamp cut by the frame border). Measured on
@@ -865,19 +865,16 @@ def lit_region(catalogue, model_id: str) -> LitRegion:
 
 
 def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: tuple,
-                     supersample: int = 4, min_depth_m: float = 0.05, want_mask: bool = True):
-    """``(mask, opening, fraction, (x0, y0))`` of the model at pose ``T_C_O``, over the
-    bounding box (clipped to an image of ``shape`` (H, W)) of its projected opening and lit
-    polygon, at offset (x0, y0):
+                     supersample: int = 4, min_depth_m: float = 0.05):
+    """``(opening, fraction, (x0, y0))`` of the model at pose ``T_C_O``, over the bounding
+    box (clipped to an image of ``shape`` (H, W)) of its projected opening and lit polygon,
+    at offset (x0, y0):
 
-    * ``mask``: the pixels at least half of whose area shows the model's lit surface: its
-      polygon minus every occluder face projected over it (painter's rule: all occluders
-      lie between the lit plane and a camera on the floor side);
     * ``opening``: the pixels at least half inside the emitter polygon (z = 0, the opening);
     * ``fraction``: the share of the opening's projected area through which the lit
-      surface is seen (1 for a flush diffuser seen squarely; model_4 at 40° ≈ 0.5).
-
-    ``want_mask`` False: ``mask`` is None (not rasterised down; the fraction needs only counts).
+      surface is seen: its polygon minus every occluder face projected over it (painter's
+      rule: all occluders lie between the lit plane and a camera on the floor side); 1 for
+      a flush diffuser seen squarely, model_4 at 40° ≈ 0.5.
 
     Rasterised at ``supersample``× (2 mm blades are 0.3 px at 4 m). None when the polygon
     is behind the camera or outside the image; fraction 0 when its lit side faces away."""
@@ -905,7 +902,7 @@ def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: t
     opening = coarse(op)
     c_O = -R.T @ t
     if c_O[2] <= lit.z_e:  # the lit side faces away from the camera
-        return (np.zeros((h, w), bool) if want_mask else None), opening, 0.0, (x0, y0)
+        return opening, 0.0, (x0, y0)
     mk = np.zeros((h * S, w * S), np.uint8)
     poly = fine(uv0)
     cv2.fillPoly(mk, [poly], S * S, cv2.LINE_8, 4)
@@ -921,7 +918,7 @@ def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: t
             for i in np.flatnonzero(hit):  # one fill per face: cv2.fillPoly's even-odd rule would cancel overlaps
                 cv2.fillPoly(mk, [uv[lit.outline[i]]], 0, cv2.LINE_8, 4)
     fraction = float(np.count_nonzero(mk)) / max(float(np.count_nonzero(op)), 1.0)
-    return (coarse(mk) if want_mask else None), opening, fraction, (x0, y0)
+    return opening, fraction, (x0, y0)
 
 
 def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T_ref: np.ndarray,
@@ -946,8 +943,7 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
     this tells model_1 from model_4. The tolerance absorbs what glare and blur do to a
     thin occluded strip (a flush diffuser's 6 mm bezel hides ~20 % of the opening at 10°
     elevation, which the saturated region barely shows); ``min_best_iou`` is tested on the
-    IoU without ρ. ``"mask"``: the IoU of the predicted visible lit mask instead (not shipped:
-    it needs the louvre cells aligned to the pixel). ``in_image``: the union counts only the
+    IoU without ρ. ``in_image``: the union counts only the
     part of the projected polygon inside the frame (a lamp cut by the frame border is lit
     only up to it; else the whole model_1 polygon counts and a shorter model_2 fitted on the
     visible part wins the term)."""
@@ -990,19 +986,14 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
     for m, T in poses.items():
         rho = 1.0
         if visible:  # the part of the model's lit surface its own frame and louvres let through
-            r = visible_lit_mask(camera, T, lit_region(catalogue, m), frame.shape, min_depth_m=min_depth_m,
-                                 want_mask=visible == "mask")
+            r = visible_lit_mask(camera, T, lit_region(catalogue, m), frame.shape, min_depth_m=min_depth_m)
             if r is None:
                 out[m] = raw[m] = 0.0
                 continue
-            pm, po, frac, (u0, v0) = r
+            po, frac, (u0, v0) = r
             a0, b0 = max(u0, x0), max(v0, y0)
             a1, b1 = min(u0 + po.shape[1], x1), min(v0 + po.shape[0], y1)
             ov = (slice(b0 - v0, b1 - v0), slice(a0 - u0, a1 - u0)), (slice(b0 - y0, b1 - y0), slice(a0 - x0, a1 - x0))
-            if visible == "mask":  # IoU of the visible lit mask itself
-                inter = float((pm[ov[0]] & blob[ov[1]]).sum()) if a1 > a0 and b1 > b0 else 0.0
-                out[m] = raw[m] = inter / max(float(pm.sum()) + a_blob - inter, 1.0)
-                continue
             # the saturated share of the opening against the predicted lit share: cell for
             # cell alignment of model_4's louvres would make a 1-2 px pose error cost as much
             # as the wrong twin
@@ -1033,7 +1024,7 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
     iou = emitter_overlap(frame, camera, {m: v["res"].T_C_O for m, v in results.items()}, catalogue,
                           T_ref, ref_model, float(params.get("emitter_level", 230.0)),
                           min_best_iou=float(params.get("emitter_min_iou", 0.3)),
-                          visible={"polygon": False, "visible": True, "mask": "mask"}[
+                          visible={"polygon": False, "visible": True}[
                               str(params.get("emitter_region", EMITTER_REGION))],
                           share_tol=float(params.get("emitter_share_tol", EMITTER_SHARE_TOL)),
                           in_image=bool(params.get("emitter_in_image", EMITTER_IN_IMAGE)))
@@ -1044,7 +1035,7 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
 
 
 EMITTER_IOU_POWER = 2.0  # shipped default of emitter_iou_power (pipeline.yaml)
-EMITTER_REGION = "polygon"  # shipped default of emitter_region (pipeline.yaml): visible | polygon | mask
+EMITTER_REGION = "polygon"  # shipped default of emitter_region (pipeline.yaml): polygon | visible
 EMITTER_SHARE_TOL = 0.1  # shipped default of emitter_share_tol (pipeline.yaml)
 EMITTER_IN_IMAGE = True  # shipped default of emitter_in_image (pipeline.yaml)
 
