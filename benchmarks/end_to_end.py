@@ -10,15 +10,20 @@ caches; see main()), then, in one process and one after the other on the same fr
 
 1. a cold run with 1 worker (fresh cache),
 2. a cold run with 2 workers (fresh cache),
-3. a warm rerun of (2) (every entry cached: only planning and the hash checks), in this
-   process (``warm_over_cold``) and as the whole ``lampflow run`` command in a fresh
-   interpreter (``warm_cli_over_cold``: imports and the volatile report pages included).
+3. a warm rerun of (2) (every entry cached: only planning and the hash checks), as the whole
+   ``lampflow run`` command a user types, in a fresh interpreter (``warm_over_cold``: interpreter
+   start, imports, planning, the report pages; median of ``--warm-runs`` runs), and in this
+   process (``warm_in_process_over_cold``: planning and the hash checks only). The cold run of a
+   user's command ends by publishing the reports (which memoizes the volatile timing page); the
+   timed cold run here does not publish, so the reports are published once, untimed, before the
+   warm command is timed.
 
 Printed: frames per second end to end (cold, 2 workers; the ``templates`` stage,
 global and computed once per catalogue, is inside that time), the share of the
 summed stage time per stage (from the cache's metadata records), the speed-up of 2
 workers over 1, and warm/cold. ``--json`` prints the same as one JSON object with
-keys ``fps``, ``fps_1_worker``, ``speedup_2_over_1``, ``warm_over_cold``,
+keys ``fps``, ``fps_1_worker``, ``speedup_2_over_1``, ``warm_over_cold`` (the whole command),
+``warm_in_process_over_cold``, ``warm_cli_s`` (each warm command's seconds),
 ``stage_share``, ``stage_ms_per_frame``, ``peak_rss_mb``, the raw seconds and the CPU
 seconds of each cold run (``cpu_*``, ``cores_busy_*``: on a shared machine the speed-up is
 bounded by the CPU other processes leave, so read it with the load averages printed).
@@ -41,7 +46,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from lampflow.engine import build_plan, execute  # noqa: E402
+from lampflow.engine import build_plan, execute, publish  # noqa: E402
 from lampflow.cache import Cache  # noqa: E402
 from lampflow.pipeline import load_pipeline  # noqa: E402
 from lampflow.survey import load_survey  # noqa: E402
@@ -101,6 +106,25 @@ def stage_records(cache_dir: Path) -> dict[str, dict]:
     return out
 
 
+def idle_tail(cache_dir: Path) -> float | None:
+    """The tail of the run in which a worker waits for another's batch chain, from the records:
+    seconds from the moment the earliest-done worker process finished its last entry (any stage,
+    e.g. the global tensor_comparison) before the last per-frame entry ended, to that end."""
+    metas = [json.loads((d / "meta.json").read_text()) for _, _, d in Cache(cache_dir).entries()]
+    runs = [m["run_id"] for m in metas if m.get("batch") is not None]
+    if not runs:
+        return None
+    run = max(set(runs), key=runs.count)            # the cold run's entries
+    metas = [m for m in metas if m["run_id"] == run]
+    end = max(m["started"] + m["seconds"] for m in metas if m.get("batch") is not None)
+    last: dict[int, float] = {}
+    for m in metas:
+        e = m["started"] + m["seconds"]
+        if e <= end:
+            last[m["pid"]] = max(last.get(m["pid"], 0.0), e)
+    return round(end - min(last.values()), 2) if len(last) > 1 else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=600)
@@ -110,6 +134,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lampflow_bench_end_to_end"))
     ap.add_argument("--warmup-frames", type=int, default=16,
                     help="frames of an untimed cold run first (0: none)")
+    ap.add_argument("--warm-runs", type=int, default=3, help="timed warm `lampflow run` commands (median)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
@@ -128,17 +153,22 @@ def main() -> None:
     t1, s1 = cold_run(survey, args.work / "cache_1", args.scheduler, 1)
     t2, s2 = cold_run(survey, args.work / "cache_2", args.scheduler, 2)
     tw, sw = timed_run(survey, args.work / "cache_2", args.scheduler, 2)
+    # what the user's cold command would have ended with (untimed): publishing the reports
+    publish(build_plan(PIPELINE, load_survey(survey, load_pipeline(PIPELINE)), args.work / "cache_2"),
+            args.work / "reports_warm")
     # the rerun as a user meets it: the whole command (interpreter start, imports, planning, the
-    # volatile report pages that every run rewrites), against the in-process cold run above
-    twc = cli_run(survey, args.work / "cache_2", args.work / "reports_warm", args.scheduler, 2)
+    # report pages every run publishes), against the in-process cold run above
+    twcs = [cli_run(survey, args.work / "cache_2", args.work / "reports_warm", args.scheduler, 2)
+            for _ in range(max(1, args.warm_runs))]
+    twc = sorted(twcs)[len(twcs) // 2]
     rec = stage_records(args.work / "cache_2")
     total = sum(r["seconds"] for r in rec.values())
     n = args.frames
     result = {
         "frames": n, "size": list(size), "scheduler": args.scheduler, "load_avg_1min": os.getloadavg()[0],
         "fps": round(n / t2, 3), "fps_1_worker": round(n / t1, 3),
-        "speedup_2_over_1": round(t1 / t2, 3), "warm_over_cold": round(tw / t2, 5),
-        "warm_cli_s": round(twc, 2), "warm_cli_over_cold": round(twc / t2, 4),
+        "speedup_2_over_1": round(t1 / t2, 3), "warm_over_cold": round(twc / t2, 4),
+        "warm_in_process_over_cold": round(tw / t2, 5), "warm_cli_s": [round(v, 2) for v in twcs],
         "cold_1_worker_s": round(t1, 2), "cold_2_workers_s": round(t2, 2), "warm_s": round(tw, 3),
         # CPU seconds of the run (all processes and threads) and CPU / wall: the cores a run
         # kept busy. On a shared machine the wall-time speed-up is bounded by the CPU the
@@ -148,7 +178,7 @@ def main() -> None:
         "cpu_ms_per_frame_1_worker": round(s1["cpu_s"] / n * 1e3, 1),
         "cpu_ms_per_frame_2_workers": round(s2["cpu_s"] / n * 1e3, 1),
         "load_avg_1min_start": load0, "warmup_s": round(tw0, 2),
-        "entries": s2["computed"], "warm_computed": sw["computed"],
+        "entries": s2["computed"], "warm_computed": sw["computed"], "idle_tail_2_workers_s": idle_tail(args.work / "cache_2"),
         "stage_share": {k: round(r["seconds"] / total, 4) for k, r in rec.items()},
         "stage_ms_per_frame": {k: round(r["seconds"] / n * 1e3, 2) for k, r in rec.items()},
         "peak_rss_mb": {k: round(r["peak_rss_mb"], 1) for k, r in rec.items()},
@@ -161,9 +191,11 @@ def main() -> None:
     print(f"  cold, 1 worker     {t1:9.1f} s   {n / t1:6.2f} frames/s   CPU {s1['cpu_s']:7.1f} s "
           f"({s1['cpu_s'] / t1:.2f} cores busy)")
     print(f"  cold, 2 workers    {t2:9.1f} s   {n / t2:6.2f} frames/s   CPU {s2['cpu_s']:7.1f} s "
-          f"({s2['cpu_s'] / t2:.2f} cores busy)   speed-up {t1 / t2:.2f}×")
-    print(f"  warm rerun         {tw:9.3f} s   warm/cold {tw / t2:.4f}  ({sw['computed']} entries computed)")
-    print(f"  warm `lampflow run`{twc:9.2f} s   /cold {twc / t2:.4f}  (the whole command)")
+          f"({s2['cpu_s'] / t2:.2f} cores busy)   speed-up {t1 / t2:.2f}×   idle tail "
+          f"{result['idle_tail_2_workers_s']} s")
+    print(f"  warm `lampflow run`{twc:9.2f} s   warm/cold {twc / t2:.4f}  (the whole command, median of "
+          f"{', '.join(f'{v:.2f}' for v in twcs)} s)")
+    print(f"  warm, in process   {tw:9.3f} s   warm/cold {tw / t2:.4f}  ({sw['computed']} entries computed)")
     print("  stage           share   ms/frame   peak RSS")
     for k, r in sorted(rec.items(), key=lambda kv: -kv[1]["seconds"]):
         print(f"    {k:12s} {r['seconds'] / total:7.1%} {r['seconds'] / n * 1e3:9.1f} {r['peak_rss_mb']:8.0f} MB")

@@ -81,12 +81,12 @@ def _resolve_survey(p: Path | None) -> Path:
 
 
 def _setup(args):
-    from .engine import build_plan
-    from .pipeline import default_pipeline_path, load_pipeline
+    from .engine import build_plan, cached_pipeline
+    from .pipeline import default_pipeline_path
     from .survey import load_survey
 
     pipeline_path = (args.pipeline or default_pipeline_path()).resolve()
-    pipeline = load_pipeline(pipeline_path)
+    pipeline = cached_pipeline(pipeline_path)     # the one build_plan uses (loaded and checked once)
     survey = load_survey(_resolve_survey(args.survey), pipeline)
     cache = (args.cache or survey.cache or _project_root() / "cache").resolve()
     reports = (getattr(args, "reports", None) or survey.reports or _project_root() / "reports" / survey.name).resolve()

@@ -18,6 +18,8 @@ import contextlib
 import fcntl
 import functools
 import hashlib
+import importlib.util
+import json
 import os
 import pickle
 import platform
@@ -59,9 +61,24 @@ def project_root() -> Path:
 # ------------------------------------------------------------------------------------
 # per-process memo of expensive, immutable things (pipelines, sources, global entries)
 
-@functools.lru_cache(maxsize=8)
 def _pipeline(path: str) -> Pipeline:
+    try:
+        st = os.stat(path)
+        stamp = (st.st_mtime_ns, st.st_size)
+    except OSError:
+        stamp = None            # load_pipeline names the unreadable file
+    return _pipeline_at(path, stamp)
+
+
+@functools.lru_cache(maxsize=8)
+def _pipeline_at(path: str, stamp) -> Pipeline:
+    """Memo per file version: an edited pipeline.yaml is loaded (and checked) again."""
     return load_pipeline(path)
+
+
+def cached_pipeline(path: str | Path) -> Pipeline:
+    """The pipeline at ``path``, loaded and checked once per process (build_plan's own)."""
+    return _pipeline(str(Path(path).resolve()))
 
 
 _VALUES: dict[str, Any] = {}
@@ -132,6 +149,7 @@ class Plan:
     stages: list[str]             # stages (and "frames") in run order
     n_frames_total: int
     n_frames_posed: int
+    memo_records: dict[str, dict] = field(default_factory=dict)   # planning memo to write (execute)
 
     def stage_tasks(self, stage: str) -> list[Task]:
         return [t for t in self.tasks.values() if t.stage == stage]
@@ -150,15 +168,15 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
     pipeline = _pipeline(str(Path(pipeline_path).resolve()))
     run_id = uuid.uuid4().hex
     digests: dict[str, str] = {}
+    memo_records: dict[str, Any] = {}
     frames_source = frame_table = camera = T_D_C = None
     if survey is not None:
         frames_source = open_frame_source(survey.frames, survey.base, survey.path)
         camera = read_camera_yaml(survey.intrinsics)
-        T_D_C = survey.T_D_C
-        traj = read_tum(survey.poses)
         ids = frames_source.frame_ids
         times = frames_source.times[ids]
-        tq, ok, reason = interpolate(traj, times, survey.max_gap_s, survey.on_gap)
+        T_D_C = _memo_extrinsic(cache_root, survey, memo_records)
+        tq, ok, reason = _memo_frame_poses(cache_root, survey, times, memo_records)
         frame_table = pd.DataFrame({"frame_id": ids.astype(np.int64), "t": times, "pose_ok": ok,
                                     "pose_reason": reason})
         for i, c in enumerate(("tx", "ty", "tz", "qx", "qy", "qz", "qw")):
@@ -181,9 +199,16 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
                 raise InputError(survey.path if survey else None, spec.field, "required source is missing")
             digests[name] = "absent"
             continue
+        memo_name = _source_memo_name(pipeline, name, path)
+        known = _known_source_digest(cache_root, memo_name)
+        if known is not None:    # these bytes were loaded and accepted before: the value is loaded when a stage reads it
+            digests[name] = known
+            continue
         value, files = _load_source(pipeline, name, path)
         digests[name] = file_digest(files)
         _VALUES[f"source:{name}:{digests[name]}"] = value
+        memo_records[memo_name] = {"files": [str(f) for f in files], "digest": digests[name],   # as hashed
+                                   "dirs": _dir_stamps(path, [str(f) for f in files])}
 
     wanted = set(pipeline.stages)
     if until is not None:
@@ -200,7 +225,7 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
     batches: list[list[int]] = []
     if survey is not None:
         posed = frame_table.loc[frame_table.pose_ok, "frame_id"].to_list()
-        batches = [posed[i:i + batch_size] for i in range(0, len(posed), batch_size)]
+        batches = plan_batches(posed, batch_size)
         for b, fids in enumerate(batches):
             key = digest_json({"engine": ENGINE_FORMAT, "stage": FRAMES, "frames": digests["frame"],
                                "ids": fids})
@@ -261,13 +286,155 @@ def build_plan(pipeline_path: Path, survey: Survey | None, cache_root: Path, *,
     order = ([FRAMES] if batches else []) + [s for s in pipeline.stages if s in wanted]
     n_total = 0 if frame_table is None else len(frame_table)
     n_posed = 0 if frame_table is None else int(frame_table.pose_ok.sum())
-    return Plan(ctx, tasks, order, n_total, n_posed)
+    return Plan(ctx, tasks, order, n_total, n_posed, memo_records)
+
+
+TAIL_SPLIT_MIN_BATCHES = 8
+
+
+def plan_batches(frame_ids: list[int], batch_size: int) -> list[list[int]]:
+    """The per-frame batches: consecutive frames, ``batch_size`` per batch; on surveys of at least
+    :data:`TAIL_SPLIT_MIN_BATCHES` batches the last ``batch_size`` frames go in batches of a half, a
+    quarter and a quarter of it (shorter surveys keep whole batches, and their caches' keys).
+
+    A function of the frame ids and the batch size only (cache keys depend on a batch's frames:
+    resume needs the same batches from the same survey and parameters). The short batches at the
+    end, run last (:func:`task_rank`), bound the tail of a run: the last chains candidates →
+    refinement are short, so a worker does not wait for another's heavy 32-frame chain. From the
+    entry records of a 600-frame lab run (2 workers, 19 batches; /tmp/s7c/sim.py, dask.local's
+    LIFO schedule simulated over every placement of the heavy frames): makespan mean / max
+    141.7 / 151.5 s in dask's own order, 139.7 / 144.8 s in batch order, 139.9 / 141.6 s with
+    this split (the lower bound, work / 2, is 138.7 s). Batch order alone is worse when the survey
+    ends heavy, as that lab survey does at the code of its second record set (a loaded run,
+    /tmp/s7c/e2e/cache_2): 708.1 s against 697.1 mean / 761.0 max in dask's order, 691.9 s with
+    the split, which that run reached (691.7 s; bound 680.2 s).
+    """
+    ids = list(frame_ids)
+    n, b = len(ids), int(batch_size)
+    if n < TAIL_SPLIT_MIN_BATCHES * b or b < 4:
+        return [ids[i:i + b] for i in range(0, n, b)]
+    head, tail = ids[:n - b], ids[n - b:]
+    out = [head[i:i + b] for i in range(0, len(head), b)]
+    i = 0
+    for size in (b // 2, b // 4, b - b // 2 - b // 4):
+        out.append(tail[i:i + size])
+        i += size
+    return out
+
+
+def task_rank(task_id: str) -> int:
+    """Run order of a task: global tasks first (the templates every batch needs), then the batches
+    by index, so the short batches at the survey's end run last (:func:`plan_batches`)."""
+    stage, _, batch = task_id.partition(":")
+    return int(batch) if batch.isdigit() else -1
 
 
 def _load_source(pipeline: Pipeline, name: str, path: str):
     loader = import_object(pipeline.sources[name].loader, f"source '{name}': loader")
     value, files = loader(Path(path))
     return value, [Path(f) for f in files]
+
+
+# ------------------------------------------------------------------------------------
+# the memo: what a rerun need not redo
+#
+# ``<cache>/memo/`` holds small records that spare a warm run work whose result is known
+# (issue 10): the files a source loader read, with their digest, once the loader accepted
+# them (planning then hashes those files instead of loading the catalogue's meshes: trimesh
+# alone was 0.5 s of a 2.4 s warm demo rerun), and the outputs of volatile stages per digest
+# of their inputs. A record is never needed for correctness: a missing, unreadable or
+# outdated one means the work is done again. Planning records are written by execute()
+# (a survey that fails validation writes nothing into the cache).
+
+MEMO_DIR = "memo"
+MEMO_KEEP = 8                    # volatile outputs kept per stage (the latest ones)
+
+
+def _source_memo_name(pipeline: Pipeline, name: str, path: str) -> str:
+    spec = pipeline.sources[name]
+    mod = spec.loader.split(":", 1)[0]
+    try:                          # the loader's code: changed validation must see the files again
+        found = importlib.util.find_spec(mod)
+        code = file_digest([found.origin]) if found is not None and found.has_location else "?"
+    except (ImportError, ValueError, OSError):
+        code = "?"
+    return "source-" + digest_json({"engine": ENGINE_FORMAT, "lampflow": __version__, "source": name,
+                                    "path": str(Path(path).resolve()), "loader": spec.loader, "code": code}) + ".json"
+
+
+def _dir_stamps(source: str, files: list[str]) -> dict[str, int]:
+    """mtime_ns of the directories a loader read files from (a file added or removed there, one an
+    L3D import may pick instead of the one it read, changes them) and of a directory source itself;
+    not of the directory that holds a file source (the survey's folder, where runs may write the
+    reports)."""
+    src = Path(source)
+    dirs = {Path(f).parent for f in files} | ({src} if src.is_dir() else set())
+    if not src.is_dir():
+        dirs.discard(src.parent)
+    return {str(d): os.stat(d).st_mtime_ns for d in sorted(dirs) if d.is_dir()}
+
+
+def _known_source_digest(cache_root: Path, memo_name: str) -> str | None:
+    """The digest of a source's files when the memo lists them, their bytes are unchanged and no
+    file was added or removed in their directories since."""
+    try:
+        rec = json.loads((Path(cache_root) / MEMO_DIR / memo_name).read_text())
+        if {d: os.stat(d).st_mtime_ns for d in rec["dirs"]} != rec["dirs"]:
+            return None
+        return rec["digest"] if file_digest(rec["files"]) == rec["digest"] else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _write_memo_records(cache_root: str, records: dict[str, Any]) -> None:
+    d = Path(cache_root) / MEMO_DIR
+    d.mkdir(parents=True, exist_ok=True)
+    for name, rec in records.items():
+        tmp = d / f".{name}.{os.getpid()}.tmp"
+        tmp.write_bytes(rec if isinstance(rec, bytes) else json.dumps(rec).encode())
+        os.replace(tmp, d / name)
+
+
+def _code_digest(module_file: str) -> str:
+    return file_digest([Path(__file__).with_name(module_file)])
+
+
+def _memo_extrinsic(cache_root: Path, survey: Survey, records: dict) -> np.ndarray:
+    """The survey's T_D_C: from the memo when this extrinsic was converted before (the conversion
+    imports scipy.spatial, ~0.45 s), else converted and queued for the memo. Exact: JSON keeps a
+    float64 bit for bit."""
+    name = "extrinsic-" + digest_json({"tq": [float(v) for v in survey.extrinsic_tq],
+                                       "code": _code_digest("transforms.py")}) + ".json"
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        T = np.asarray(json.loads((Path(cache_root) / MEMO_DIR / name).read_text())["T"], np.float64).reshape(4, 4)
+        return T
+    T = np.asarray(survey.T_D_C, np.float64)
+    records[name] = {"T": T.ravel().tolist()}
+    return T
+
+
+def _memo_frame_poses(cache_root: Path, survey: Survey, times: np.ndarray, records: dict):
+    """:func:`lampflow.poses.interpolate` of the survey's pose file at the frame times, from the memo
+    when the same pose file bytes, times and gap settings were interpolated before (SLERP needs
+    scipy.spatial); a file that fails validation is never memoized, so its error is raised again."""
+    name = None
+    with contextlib.suppress(OSError, ValueError, KeyError):   # an unreadable pose file: read_tum says why
+        key = digest_json({"poses": file_digest([survey.poses]), "times": hashlib.sha256(
+            np.ascontiguousarray(times, np.float64).tobytes()).hexdigest(), "max_gap_s": float(survey.max_gap_s),
+            "on_gap": survey.on_gap, "code": _code_digest("poses.py")})
+        name = f"frame_poses-{key}.npz"
+        with np.load(Path(cache_root) / MEMO_DIR / name, allow_pickle=False) as z:
+            tq, ok, reason = z["tq"], z["ok"], z["reason"].tolist()
+        if tq.shape == (len(times), 7):
+            return tq, ok, reason
+    tq, ok, reason = interpolate(read_tum(survey.poses), times, survey.max_gap_s, survey.on_gap)
+    if name is None:
+        return tq, ok, reason
+    import io
+    buf = io.BytesIO()
+    np.savez(buf, tq=np.asarray(tq, np.float64), ok=np.asarray(ok, bool), reason=np.asarray(reason, dtype=str))
+    records[name] = buf.getvalue()
+    return tq, ok, reason
 
 
 # ------------------------------------------------------------------------------------
@@ -439,7 +606,7 @@ def _source_value(ctx: Context, pipeline: Pipeline, name: str):
     if name == "frame_samples":
         return _memo(f"frame_samples:{digest}", lambda: _frame_samples(ctx))
     if name == "run_records":
-        return run_records(ctx)
+        return _RECORDS.pop(ctx.run_id, None) or run_records(ctx)
     if digest == "absent":
         return None
     return _memo(f"source:{name}:{digest}", lambda: _load_source(pipeline, name, ctx.source_paths[name])[0])
@@ -554,6 +721,8 @@ def run_task(ctx: Context, task: Task) -> str:
                     "inputs": task.inputs, "params": stage_params(_pipeline(ctx.pipeline_path), ctx.params, task.stage)
                     if task.stage != FRAMES else {},
                     "run_id": ctx.run_id, "started": started, "seconds": seconds, "peak_rss_bytes": rss.peak_now(),
+                    # the machine's 1-minute load when the entry was done (timing page: how contended the run was)
+                    "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
                     "rss_start_bytes": rss.start, "host": socket.gethostname(), "pid": os.getpid(),
                     "versions": _versions(), **extra}
             cache.commit(d, task.stage, task.key, meta)
@@ -868,6 +1037,9 @@ def execute(plan: Plan, *, scheduler: str = "sync", workers: int = 1, force: set
     """Run every pending entry of the plan; return a summary."""
     cache = Cache(plan.ctx.cache_root)
     cache.root.mkdir(parents=True, exist_ok=True)
+    if plan.memo_records:
+        _write_memo_records(plan.ctx.cache_root, plan.memo_records)
+        plan.memo_records = {}     # written (and not sent to the workers with the plan)
     cleaned = cache.clean_leftovers()
     for t in plan.tasks.values():
         if t.stage in force:
@@ -919,6 +1091,13 @@ def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: P
         from dask.callbacks import Callback
 
         class _Cb(Callback):
+            def _start_state(self, dsk, state):
+                # dask.local pops the next task from the end of its ready list (newly ready
+                # dependents are pushed on it: a batch's chain runs depth first); the roots start
+                # in dask.order's order, whose ties between the identical batch chains follow set
+                # iteration (PYTHONHASHSEED): put them in batch order, short tail batches last
+                state["ready"].sort(key=task_rank, reverse=True)
+
             def _posttask(self, key, result, dsk, state, worker_id):
                 bar.task_done(key)
 
@@ -956,7 +1135,10 @@ def _run_graph(graph: dict, scheduler: str, workers: int, bar: Progress, plan: P
     try:
         if plan is not None and cluster is None:
             _check_workers_see(client, plan, plan_file)
-        futures = client.get(graph, keys, sync=False)
+        # the same order on a cluster: a priority per task (higher first); a dict's bound method
+        # pickles without lampflow, which the scheduler process may not have
+        top = max((task_rank(k) for k in keys), default=0) + 1
+        futures = client.get(graph, keys, sync=False, priority={k: top - task_rank(k) for k in keys}.get)
         by_future = dict(zip(futures, keys))
         for fut in as_completed(futures):
             fut.result()
@@ -992,7 +1174,7 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
     for sname, st in pipeline.stages.items():
         if st.volatile and st.publish and (set(pipeline.ancestors(sname)) <= set(plan.stages)):
             if all(cache.committed(t.stage, t.key) for u in pipeline.ancestors(sname) for t in plan.stage_tasks(u)):
-                volatile[sname] = _compute_volatile(plan, st)
+                volatile[sname] = _volatile_outputs(plan, st)
     if not items and not volatile:
         return []
     reports_dir = Path(reports_dir).resolve()
@@ -1007,18 +1189,16 @@ def publish(plan: Plan, reports_dir: Path) -> list[Path]:
             shutil.copytree(src, tmp / src.name)
         else:
             shutil.copy2(src, tmp / src.name)
-    for sname, outputs in volatile.items():
+    for sname, d in volatile.items():
         st = pipeline.stages[sname]
         for o in st.publish:
-            scratch = tmp / f".{sname}-{o}"
-            scratch.mkdir()
-            write_output(scratch, o, st.outputs[o], outputs[o])
-            src = output_path(scratch, o, st.outputs[o])
+            src = output_path(d, o, st.outputs[o])
             if st.outputs[o] == "files":
                 shutil.copytree(src, tmp, dirs_exist_ok=True)
             else:
                 shutil.copy2(src, tmp / src.name)
-            shutil.rmtree(scratch)
+    while _UNMEMOIZED:
+        shutil.rmtree(_UNMEMOIZED.pop(), ignore_errors=True)
     old = reports_dir.with_name(f".{reports_dir.name}.old-{os.getpid()}")
     # two runs publishing into one directory swap it one after the other (without the lock
     # one could move away the directory the other had just found)
@@ -1081,25 +1261,151 @@ def run_records(ctx: Context) -> dict[str, Any]:
                      # the entry's own growth: peak minus the RSS its process held at its start
                      "rss_growth_bytes": m["peak_rss_bytes"] - m.get("rss_start_bytes", m["peak_rss_bytes"]),
                      "n_frames": int(m.get("n_frames") or 0), "bytes": size, "run_id": m["run_id"],
-                     "host": m["host"], "started": m["started"]})
+                     "host": m["host"], "started": m["started"], "load_avg_1min": m.get("load_avg_1min")})
         for fid, sec in (m.get("frame_seconds") or {}).items():
             frames.append({"stage": t.stage, "frame_id": int(fid), "seconds": float(sec)})
-    total = dir_bytes(cache.root)
+    total = cache_dir_bytes(cache)
     return {"entries": pd.DataFrame(rows, columns=["stage", "batch", "key", "seconds", "peak_rss_bytes", "rss_growth_bytes", "n_frames",
-                                                   "bytes", "run_id", "host", "started"]),
+                                                   "bytes", "run_id", "host", "started", "load_avg_1min"]),
             "frames": pd.DataFrame(frames, columns=["stage", "frame_id", "seconds"]), "cache_bytes": total}
 
 
+def cache_dir_bytes(cache: Cache) -> int:
+    """Bytes of the files under the cache directory, the memo excluded (it grows as volatile
+    pages are memoized: counted, the records of a rerun would never equal the last run's).
+
+    A committed entry without dropped outputs counts its record's ``bytes`` (its outputs, written
+    at commit) plus the record file instead of a walk of its files: on the 600-frame lab cache
+    (57k files) the walk was ~1 s of every warm rerun. Equal to :func:`dir_bytes` of the
+    directory minus the memo (tests/test_engine.py).
+    """
+    root = Path(cache.root)
+    try:
+        top = list(os.scandir(root))
+    except (FileNotFoundError, NotADirectoryError):
+        return 0
+    total = 0
+    for e in top:
+        if e.name == MEMO_DIR:
+            continue
+        if e.name == "objects" and e.is_dir(follow_symlinks=False):
+            for sdir in os.scandir(e.path):
+                if not sdir.is_dir(follow_symlinks=False):
+                    total += sdir.stat(follow_symlinks=False).st_size if sdir.is_file(follow_symlinks=False) else 0
+                    continue
+                for ent in os.scandir(sdir.path):
+                    total += _entry_dir_bytes(Path(ent.path)) if ent.is_dir(follow_symlinks=False) else \
+                        (ent.stat(follow_symlinks=False).st_size if ent.is_file(follow_symlinks=False) else 0)
+        elif e.is_dir(follow_symlinks=False):
+            total += dir_bytes(e.path)
+        elif e.is_file(follow_symlinks=False):
+            total += e.stat(follow_symlinks=False).st_size
+    return total
+
+
+def _entry_dir_bytes(d: Path) -> int:
+    from .cache import DROPPED, META
+    try:
+        if not (d / DROPPED).exists():
+            rec = d / META
+            m = json.loads(rec.read_text())
+            if "bytes" in m:
+                return int(m["bytes"]) + rec.stat().st_size
+    except (OSError, ValueError):
+        pass
+    return dir_bytes(d)
+
+
 _current_plan: dict[str, Plan] = {}
+_RECORDS: dict[str, dict] = {}      # run_records computed for a volatile stage's memo key, handed to the stage
 
 
-def _compute_volatile(plan: Plan, stage: StageSpec) -> dict:
-    """Run a volatile stage in this process from cached inputs (never cached itself)."""
-    _current_plan[plan.ctx.run_id] = plan
+def _records_digest(records: dict) -> str:
+    h = hashlib.sha256()
+    for k in ("entries", "frames"):
+        h.update(dataframe_bytes(records[k]))
+    h.update(str(int(records["cache_bytes"])).encode())
+    return h.hexdigest()
+
+
+def _volatile_outputs(plan: Plan, stage: StageSpec) -> Path:
+    """A directory holding a volatile stage's outputs, run in this process from cached inputs.
+
+    The outputs are memoized (``<cache>/memo/<stage>-<digest>``) per digest of the stage's code,
+    parameters, input entries and sources, and of the run records' content: a rerun that
+    computed nothing finds the page it would render and does not import the stage's module
+    (the timing page's matplotlib figure and imports were ~1.2 s of a 2.4 s warm demo rerun,
+    issue 10). The stage must therefore be a function of its inputs (the timing page reads the
+    load average from the entries' records, not from the machine at publish time).
+    """
+    ctx = plan.ctx
+    _current_plan[ctx.run_id] = plan
+    pipeline = _pipeline(ctx.pipeline_path)
     task = Task(stage.name, stage.name, "volatile", None, None, {}, [])
+    key_doc: dict[str, Any] = {"engine": ENGINE_FORMAT, "stage": stage.name, "code": pipeline.code_digest(stage.name),
+                               "params": stage_params(pipeline, ctx.params, stage.name), "outputs": stage.outputs,
+                               "cpus": os.cpu_count(), "inputs": {}}
+    records = None
     for iname, ref in stage.inputs.items():
         if ref.kind == "stage":
-            up = _pipeline(plan.ctx.pipeline_path).stages[ref.name]
+            up = pipeline.stages[ref.name]
             task.inputs[iname] = (plan.tasks[ref.name].key if not up.per_frame else "")
-    outputs, _, _ = _compute_stage(plan.ctx, task)
-    return outputs
+            key_doc["inputs"][iname] = task.inputs[iname] or digest_json(ctx.batch_keys.get(ref.name, []))
+        elif ref.name == "run_records":
+            records = run_records(ctx)
+            key_doc["inputs"][iname] = _records_digest(records)
+        else:
+            key_doc["inputs"][iname] = ctx.source_digests.get(ref.name, ref.name)
+    memo = Path(ctx.cache_root) / MEMO_DIR
+    d = memo / f"{stage.name}-{digest_json(key_doc)}"
+    if d.is_dir():
+        with contextlib.suppress(OSError):
+            os.utime(d)             # recently used: kept by the pruning below
+        return d
+    if records is not None:
+        _RECORDS[ctx.run_id] = records
+    try:
+        outputs, _, _ = _compute_stage(ctx, task)
+    finally:
+        _RECORDS.pop(ctx.run_id, None)
+    try:
+        memo.mkdir(parents=True, exist_ok=True)
+        tmp = memo / f".tmp-{stage.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+    except OSError:                # a cache this process cannot write (lampflow report): not memoized
+        import tempfile
+        tmp = Path(tempfile.mkdtemp(prefix=f"lampflow-{stage.name}-"))
+        for o, fmt in stage.outputs.items():
+            write_output(tmp, o, fmt, outputs[o])
+        _UNMEMOIZED.append(tmp)
+        return tmp
+    try:
+        for o, fmt in stage.outputs.items():
+            write_output(tmp, o, fmt, outputs[o])
+        try:
+            os.replace(tmp, d)
+        except OSError:            # another run memoized the same outputs first
+            if not d.is_dir():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _prune_memo(memo, stage.name, keep=d)
+    return d
+
+
+_UNMEMOIZED: list[Path] = []       # volatile outputs written outside the cache: removed once published
+
+
+def _prune_memo(memo: Path, stage: str, keep: Path) -> None:
+    """Keep the :data:`MEMO_KEEP` most recently used outputs of ``stage``; drop leftovers of crashed writers."""
+    now = time.time()
+    mine = []
+    for e in os.scandir(memo):
+        with contextlib.suppress(OSError):
+            if e.name.startswith(".tmp-") and now - e.stat().st_mtime > 3600:
+                shutil.rmtree(e.path, ignore_errors=True)
+            elif e.name.startswith(f"{stage}-") and e.is_dir():
+                mine.append((e.stat().st_mtime, e.path))
+    for _, path in sorted(mine, reverse=True)[MEMO_KEEP:]:
+        if Path(path) != keep:
+            shutil.rmtree(path, ignore_errors=True)

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import ast
 import difflib
+import functools
 import graphlib
 import hashlib
 import importlib
 import importlib.util
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,9 +149,32 @@ def check_object(spec: str, what: str) -> None:
         import_object(spec, what)
         return
     try:
-        tree = ast.parse(Path(src).read_bytes(), filename=src)
-    except (OSError, SyntaxError) as exc:
+        text = Path(src).read_bytes()
+    except OSError as exc:
         raise PipelineError(f"{what} {spec!r}: cannot import module {mod_name!r} ({type(exc).__name__}: {exc})") from exc
+    # A top-level `def attr(` / `class attr` / `attr =` line settles it without parsing: ast.parse of the
+    # stage modules (~10k lines, compiled from source again on every run where bytecode is not written)
+    # was 0.25-0.5 s of a warm `lampflow run` (issue 10). Anything else (imports, tuple targets) is parsed.
+    if _top_level_binding(attr).search(text):
+        return
+    names = _module_names(src, text)
+    if attr not in names:
+        raise PipelineError(f"{what} {spec!r}: module {mod_name!r} has no function {attr!r}")
+
+
+@functools.lru_cache(maxsize=256)
+def _top_level_binding(attr: str) -> "re.Pattern[bytes]":
+    a = re.escape(attr.encode())
+    return re.compile(rb"^(?:(?:async[ \t]+)?def|class)[ \t]+" + a + rb"\b|^" + a + rb"[ \t]*(?::[^=\n]*)?=(?!=)", re.M)
+
+
+def _module_names(src: str, text: bytes) -> set[str]:
+    """Names bound by a module's top-level statements (read from its source, not run)."""
+    mod_name = Path(src).stem
+    try:
+        tree = ast.parse(text, filename=src)
+    except SyntaxError as exc:
+        raise PipelineError(f"module {mod_name!r} ({src}) does not parse ({type(exc).__name__}: {exc})") from exc
     names = set()
     for node in tree.body:      # top-level definitions, assignments and imports bind module attributes
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
@@ -159,8 +184,7 @@ def check_object(spec: str, what: str) -> None:
                 names.update(n.id for n in ast.walk(t) if isinstance(n, ast.Name))
         elif isinstance(node, (ast.Import, ast.ImportFrom)):
             names.update((a.asname or a.name).split(".")[0] for a in node.names)
-    if attr not in names:
-        raise PipelineError(f"{what} {spec!r}: module {mod_name!r} has no function {attr!r}")
+    return names
 
 
 def import_object(spec: str, what: str):

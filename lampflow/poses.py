@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError
 
@@ -103,6 +102,9 @@ def interpolate(traj: Trajectory, t_frames: np.ndarray, max_gap_s: float,
     ok = reason == ""
     tq = np.full((len(t_frames), 7), np.nan)
     if ok.any():
+        # imported here: scipy.spatial costs ~0.45 s to import and a warm run takes the frame poses
+        # from the engine's memo (issue 10)
+        from scipy.spatial.transform import Rotation, Slerp
         tf = t_frames[ok]
         for k in range(3):
             tq[ok, k] = np.interp(tf, traj.t, traj.tq[:, k])

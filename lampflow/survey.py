@@ -25,6 +25,7 @@ survey file, the field (dotted) and what was expected.
 from __future__ import annotations
 
 import difflib
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,6 @@ import yaml
 
 from .errors import InputError
 from .pipeline import Pipeline
-from .transforms import pose_from_tq
 
 ENGINE_FIELDS = ("name", "frames", "camera", "poses", "params", "cache", "reports", "scheduler", "batch_size",
                  "drop_after_use")
@@ -48,7 +48,7 @@ class Survey:
     name: str
     frames: dict[str, Any]
     intrinsics: Path
-    T_D_C: np.ndarray
+    extrinsic_tq: list[float]      # T_D_C as [tx, ty, tz, qx, qy, qz, qw], unit quaternion
     poses: Path
     max_gap_s: float
     on_gap: str
@@ -63,6 +63,13 @@ class Survey:
     @property
     def base(self) -> Path:
         return self.path.parent
+
+    @functools.cached_property
+    def T_D_C(self) -> np.ndarray:
+        """4×4 pose sensor ← camera, built when first used (scipy's Rotation: a warm run takes it
+        from the engine's memo and imports no scipy, issue 10)."""
+        from .transforms import pose_from_tq
+        return pose_from_tq(self.extrinsic_tq)
 
 
 def _suggest(word: str, options) -> str:
@@ -170,8 +177,7 @@ def load_survey(path: str | Path, pipeline: Pipeline) -> Survey:
     qn = float(np.linalg.norm(ext[3:]))
     if not 0.9 < qn < 1.1:
         raise InputError(path, "camera.extrinsic", f"quaternion norm {qn:.3f} is not ≈ 1")
-    ext = list(ext[:3]) + list(np.asarray(ext[3:], float) / qn)
-    T_D_C = pose_from_tq(ext)
+    ext = [float(v) for v in ext[:3]] + [float(v) for v in np.asarray(ext[3:], float) / qn]
 
     poses = req("poses")
     if isinstance(poses, str):
@@ -254,6 +260,6 @@ def load_survey(path: str | Path, pipeline: Pipeline) -> Survey:
         if pipeline.stages[d].publish:
             raise InputError(path, "drop_after_use", f"stage '{d}' publishes reports; it cannot be dropped")
 
-    return Survey(path=path, name=name, frames=frames, intrinsics=intrinsics, T_D_C=T_D_C, poses=pose_file,
+    return Survey(path=path, name=name, frames=frames, intrinsics=intrinsics, extrinsic_tq=ext, poses=pose_file,
                   max_gap_s=float(max_gap), on_gap=on_gap, sources=sources, params=checked,
                   cache=opt_dir("cache"), reports=opt_dir("reports"), scheduler=sched, batch_size=batch, drop_after_use=drop)

@@ -88,9 +88,11 @@ NaN (e.g. a recall without lamps) is written as null.
 
 Files of ``timing`` (output ``timing``, format ``files``)
 ---------------------------------------------------------
-``timing.json``: ``load_average`` (1, 5, 15 min, when timed) and ``cpu_count``;
-``cache_bytes`` (the whole cache directory, entries of earlier code and
-params included); ``stages`` {stage: ``entries, frames, total_s, frame_median_ms,
+``timing.json``: ``entry_load_1min`` {min, median, max, n}: the machine's 1-minute load
+average when this plan's entries were committed (from their records; null for entries recorded
+before it was kept) and ``cpu_count`` — the page is a function of the records (the engine memoizes it
+per records digest, so a rerun that computed nothing does not redraw it); ``cache_bytes`` (the whole
+cache directory but the engine's memo, entries of earlier code and params included); ``stages`` {stage: ``entries, frames, total_s, frame_median_ms,
 frame_p95_ms, frame_mean_ms, peak_rss_mb`` (largest sampled RSS of the process computing an
 entry: the whole process, so an upper bound when stages share a process), ``rss_growth_mb``
 (largest growth of that RSS during one entry of the stage, above what the process held when
@@ -1237,8 +1239,9 @@ def timing_html(doc: dict, plot: bytes) -> bytes:
              f"<style>{CSS}</style></head><body><header><h1>Timing and memory</h1>"
              '<p>from the cache\'s records of this run · <a style="color:#cfe0ff" href="index.html">back to the report'
              '</a> (frames processed and skipped, with the reasons: its <i>Frames</i> section)'
-             + (f' · load average at report time {doc["load_average"][0]:.2f} on {doc["cpu_count"]} CPUs'
-                if doc.get("load_average") else "") + '</p></header><main>',
+             + (f' · 1-min load average while its entries were computed {doc["entry_load_1min"]["min"]:.1f}–'
+                f'{doc["entry_load_1min"]["max"]:.1f} (median {doc["entry_load_1min"]["median"]:.1f}) on {doc["cpu_count"]} CPUs'
+                if doc.get("entry_load_1min") else "") + '</p></header><main>',
              '<div class="cards">' + _card(f"{total_s:.1f} s", "stage time, all entries", "sum of the entries' times")
              + _card(f"{plan_mb:.1f} MB", "this run's cache entries",
                      f'whole cache directory: {doc["cache_bytes"] / 2**20:.1f} MB')
@@ -1308,9 +1311,15 @@ def timing(records: dict, comparison: dict, camera, params: dict) -> dict:
             smp["rois_recorded"]["stage_ms"] = 1e3 * stage_s[fid] if fid in stage_s else None
     per_frame = {int(k): float(v) for k, v in comparison["per_frame"].items()}
     import os
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    # the load when the entries were computed (their records), not at publish time: the page is then a
+    # function of its inputs and a rerun that computed nothing reuses it (engine: volatile memo)
+    e = records.get("entries")
+    la = (pd.to_numeric(e["load_avg_1min"], errors="coerce").dropna().to_numpy(float)
+          if e is not None and "load_avg_1min" in e else np.zeros(0))
+    entry_load = ({"min": float(la.min()), "median": float(np.median(la)), "max": float(la.max()), "n": int(la.size)}
+                  if la.size else None)
     doc = {"cache_bytes": int(records.get("cache_bytes") or 0), "stages": _stage_table(records),
-           "load_average": list(load) if load else None, "cpu_count": os.cpu_count(),
+           "entry_load_1min": entry_load, "cpu_count": os.cpu_count(),
            "tensors": comparison, "parallel_rois": int(p["parallel_rois"]), "image_size": [int(camera.width), int(camera.height)] if camera is not None else None}
     plot = tensor_time_figure(per_frame, records, comparison, int(p["dpi"]))
     doc = _clean(doc)

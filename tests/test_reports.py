@@ -339,13 +339,13 @@ def test_timing_on_constructed_records():
     entries = pd.DataFrame([
         {"stage": "tensors", "batch": 0, "key": "a", "seconds": 0.5, "peak_rss_bytes": 300 * 2**20,
          "rss_growth_bytes": 120 * 2**20, "n_frames": 2,
-         "bytes": 1000, "run_id": "r1", "host": "h", "started": 0.0},
+         "bytes": 1000, "run_id": "r1", "host": "h", "started": 0.0, "load_avg_1min": 6.0},
         {"stage": "tensors", "batch": 1, "key": "b", "seconds": 0.7, "peak_rss_bytes": 500 * 2**20,
          "rss_growth_bytes": 80 * 2**20, "n_frames": 2,
-         "bytes": 3000, "run_id": "r2", "host": "h", "started": 1.0},
+         "bytes": 3000, "run_id": "r2", "host": "h", "started": 1.0, "load_avg_1min": 2.0},
         {"stage": "fusion", "batch": -1, "key": "c", "seconds": 0.1, "peak_rss_bytes": 200 * 2**20,
-         "rss_growth_bytes": 5 * 2**20, "n_frames": 0,
-         "bytes": 10, "run_id": "r2", "host": "h", "started": 2.0}])
+         "rss_growth_bytes": 5 * 2**20, "n_frames": 0,       # recorded before entries kept the load
+         "bytes": 10, "run_id": "r2", "host": "h", "started": 2.0, "load_avg_1min": None}])
     frames = pd.DataFrame({"stage": ["tensors"] * 4, "frame_id": [5, 6, 7, 8], "seconds": [0.01, 0.02, 0.03, 0.04]})
     records = {"entries": entries, "frames": frames, "cache_bytes": 123456}
     comparison = tensor_comparison(rois, {7: img}, {"whole_image_frames": 1})["comparison"]
@@ -368,3 +368,8 @@ def test_timing_on_constructed_records():
     assert doc["tensors"]["per_frame"] == {"7": 30.0}
     page = out["timing.html"].decode()
     assert "ROIs, in the run" in page and "<script" not in page and out["tensor_times.png"][:4] == b"\x89PNG"
+    # the load while the entries were computed, from their records (not the machine's at publish time):
+    # the page is a function of its inputs, which the engine's memo of volatile pages relies on
+    assert doc["entry_load_1min"] == {"min": 2.0, "median": 4.0, "max": 6.0, "n": 2}
+    assert "while its entries were computed 2.0–6.0" in page
+    assert timing(records, comparison, _camera(), {})["timing"] == out
