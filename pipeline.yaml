@@ -74,6 +74,8 @@ stages:
       louvre_max_depth_ratio: 1.5   # ... cell depth along the chain <= this x its facing side (lamps end to end are longer)
       louvre_max_gap_depth: 4.0     # ... gap <= this x the thicker one's thickness (parallel lamps side by side: >= 6.5)
       louvre_min_fill: 0.15     # ... the two fill >= this of their joint hull
+      louvre_end_gap_tol: 0.25  # > 0: a chain's end sliver (last cell before the cut-off) at the chain's own blade gap (within this x it + 1 px) joins it, outline left out (stages/candidates.py: louvre_groups). r40 re-rendered route (/tmp/s7f, lampflow run): accepted false detections in model_4 openings 59 -> 26, precision 0.7625 -> 0.8571, fused lamps 20 -> 17 (matched 7, dup 1), no true sighting lost; benchmarks/candidates.py lab+office+demo recall, distractors, corner error, poses within 10 % unchanged
+      louvre_border_clip: 0.3   # > 0: cells cut by the image border pair against the shorter facing side if both are this thin (thickness / longer facing side) and their free ends line up; joins a chain, never starts one. With end_gap_tol on r40: false in model_4 openings 26 -> 23, precision 0.8571 -> 0.8674, fused 17 -> 15, ids 223/228 -> 224/229; 0.5 without the free-end/seed rules merged lamps (recall 0.898 -> 0.806); benchmarks unchanged
       recessed_emitters: true   # fit a recessed emitter's (model_4 reflector, depth from the mesh) lit outline, not its opening ...
       recess_min_cells: 3       # ... on blobs merged from at least this many contours (louvre cells)
       lip_emitters: false       # flush emitters (models 1-3): corners corrected for the bezel lip hiding the near rim (refine_lip_pose); off: with

@@ -35,16 +35,25 @@ from __future__ import annotations
 import math
 
 import cv2
+import numba
 import numpy as np
 
 VARIANTS = ("combined", "inner", "outer")
+
+# numba's on-disk cache records the module's name and imports it again when loading: cache only
+# for the package's own module (a copy loaded under another name, e.g. for an A/B comparison,
+# compiles in memory instead of failing on a cache written under another name)
+_NB_CACHE = __name__.startswith("lampflow.")
 
 
 def signed_area(poly: np.ndarray) -> float:
     """Shoelace signed area of an (n, 2) polygon (positive = counter-clockwise in x-right/y-up axes)."""
     p = np.asarray(poly, float)
     x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    if not len(p):
+        return 0.0
+    # np.roll(·, -1) by concatenation: the same vectors without np.roll's overhead (hot: ~50 calls per frame)
+    return 0.5 * float(np.dot(x, np.concatenate((y[1:], y[:1]))) - np.dot(np.concatenate((x[1:], x[:1])), y))
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -182,6 +191,16 @@ def _reduce(C: np.ndarray, k: int, variant: str) -> np.ndarray:
     order (so bit-identical; tests/test_polyfit.py compares with the array version), kept between
     steps; only the 6 around a move are recomputed. Ties go to the lowest index, as ``np.argmin``.
     """
+    P = np.ascontiguousarray(np.asarray(C, float).reshape(-1, 2))
+    if len(P) <= k:
+        return P.copy()
+    # the loop below as one numba call (same operations, same ties: bit-identical; ~0.5 ms → µs
+    # per call, 6 calls per frame); the Python loop is kept as the reference (_reduce_py)
+    return _reduce_nb(P, int(k), variant != "outer", variant != "inner")
+
+
+def _reduce_py(C: np.ndarray, k: int, variant: str) -> np.ndarray:
+    """:func:`_reduce` in plain Python floats (the reference of :func:`_reduce_nb`)."""
     P = [(float(x), float(y)) for x, y in np.asarray(C, float).reshape(-1, 2)]
     if len(P) <= k:
         return np.array(P, float).reshape(-1, 2)
@@ -242,6 +261,92 @@ def _outer_py(prev, cur, nxt, nxt2, eps: float = 1e-12):
         return math.inf, cur
     ap = (cur[0] + s * d1x, cur[1] + s * d1y)
     return _tri_py(cur, ap, nxt), ap
+
+
+@numba.njit(cache=_NB_CACHE, nogil=True)
+def _tri_nb(ax, ay, bx, by, cx, cy):
+    return 0.5 * abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+
+
+@numba.njit(cache=_NB_CACHE, nogil=True)
+def _outer_nb(px, py, cx, cy, nx, ny, n2x, n2y):
+    """:func:`_outer_py` (same operations): ``(score, apex x, apex y)``."""
+    eps = 1e-12
+    d1x, d1y = cx - px, cy - py
+    d2x, d2y = nx - n2x, ny - n2y
+    denom = d1x * (-d2y) - d1y * (-d2x)
+    rx, ry = nx - cx, ny - cy
+    scale = math.sqrt(d1x * d1x + d1y * d1y) * math.sqrt(d2x * d2x + d2y * d2y)
+    big = eps if eps > scale else scale              # Python's max(scale, eps)
+    ok = abs(denom) > eps * big
+    safe = denom if ok else 1.0
+    s = (rx * (-d2y) - ry * (-d2x)) / safe
+    t = (d1x * ry - d1y * rx) / safe
+    if not (ok and s > 0 and t > 0):
+        return math.inf, cx, cy
+    apx, apy = cx + s * d1x, cy + s * d1y
+    return _tri_nb(cx, cy, apx, apy, nx, ny), apx, apy
+
+
+@numba.njit(cache=_NB_CACHE, nogil=True)
+def _score_nb(X, Y, n, i, inner_on, outer_on, s_in, s_out, ax, ay):
+    """Inner and outer scores (and the outer move's apex) of vertex ``i`` of the ``n``-gon X, Y."""
+    if inner_on:
+        s_in[i] = _tri_nb(X[i], Y[i], X[(i + 1) % n], Y[(i + 1) % n], X[(i + 2) % n], Y[(i + 2) % n])
+    if outer_on:
+        j = (i - 1) % n
+        s_out[i], ax[i], ay[i] = _outer_nb(X[j], Y[j], X[i], Y[i], X[(i + 1) % n], Y[(i + 1) % n],
+                                           X[(i + 2) % n], Y[(i + 2) % n])
+
+
+@numba.njit(cache=_NB_CACHE, nogil=True)
+def _reduce_nb(C, k, inner_on, outer_on):
+    """:func:`_reduce_py` on arrays: the same scores, moves and ties (first minimum)."""
+    n = C.shape[0]
+    X, Y = C[:, 0].copy(), C[:, 1].copy()
+    s_in = np.full(n, math.inf)
+    s_out = np.full(n, math.inf)
+    ax, ay = X.copy(), Y.copy()
+    for i in range(n):
+        _score_nb(X, Y, n, i, inner_on, outer_on, s_in, s_out, ax, ay)
+    s_now = np.empty(n)
+    while n > k:
+        any_fin = False
+        for i in range(n):
+            if math.isfinite(s_out[i]) or math.isfinite(s_in[i]):
+                any_fin = True
+                break
+        for i in range(n):
+            if any_fin:
+                s_now[i] = s_in[i]
+            else:       # no move defined: inner scores (see _reduce_py)
+                s_now[i] = _tri_nb(X[i], Y[i], X[(i + 1) % n], Y[(i + 1) % n], X[(i + 2) % n], Y[(i + 2) % n])
+        m_in = 0
+        for i in range(1, n):
+            if s_now[i] < s_now[m_in]:
+                m_in = i
+        m_out = 0
+        for i in range(1, n):
+            if s_out[i] < s_out[m_out]:
+                m_out = i
+        if s_out[m_out] < s_now[m_in]:
+            X[m_out], Y[m_out] = ax[m_out], ay[m_out]
+            m = m_out
+        else:
+            m = m_in
+        r = (m + 1) % n
+        for i in range(r, n - 1):       # RemoveElement(C, m+1)
+            X[i], Y[i], s_in[i], s_out[i], ax[i], ay[i] = X[i + 1], Y[i + 1], s_in[i + 1], s_out[i + 1], ax[i + 1], ay[i + 1]
+        n -= 1
+        if n <= k:
+            break
+        mm = m if r > m else m - 1
+        for d in range(-3, 3):
+            _score_nb(X, Y, n, (mm + d) % n, inner_on, outer_on, s_in, s_out, ax, ay)
+    out = np.empty((n, 2))
+    out[:, 0] = X[:n]
+    out[:, 1] = Y[:n]
+    return out
 
 
 def polygon_alternatives(points: np.ndarray, k: int, ratio: float, variant: str = "combined") -> list[np.ndarray]:
@@ -322,6 +427,9 @@ def refine_polygon_sides(poly: np.ndarray, points: np.ndarray, normals: np.ndarr
         return P.copy()
     sgn = 1.0 if signed_area(P) > 0 else -1.0      # inward normal of side i = sgn · rot90(t)
     lines = []                                       # (point on line, unit direction) per side
+    # once, not per side (the same values)
+    nrm = np.asarray(normals, float).reshape(-1, 2) if normals is not None else None
+    cos_max = np.cos(np.radians(max_normal_deg))
     for i in range(k):
         a, b = P[i], P[(i + 1) % k]
         d = b - a
@@ -335,8 +443,8 @@ def refine_polygon_sides(poly: np.ndarray, points: np.ndarray, normals: np.ndarr
         s = rel @ t
         off = rel @ n_in
         sel = (s >= end_frac * L) & (s <= (1 - end_frac) * L) & (np.abs(off) <= band_px)
-        if normals is not None:
-            sel &= (np.asarray(normals, float).reshape(-1, 2) @ n_in) >= np.cos(np.radians(max_normal_deg))
+        if nrm is not None:
+            sel &= (nrm @ n_in) >= cos_max
         if int(sel.sum()) < min_points:
             lines.append((a, t))
             continue

@@ -86,7 +86,13 @@ Pipeline for one greyscale frame (paper §3.2.1–3.2.3):
    their width (``louvre_max_gap_depth``), lamps end to end are long along the chain
    (``louvre_max_depth_ratio``). An unsaturated contour joins a chain only through a
    saturated chain member, so the saturated-core rule above still keeps a lit housing
-   side out of the lamp's blob.
+   side out of the lamp's blob. Near the cut-off (issue 5/7, the 20k demo route
+   re-rendered, /tmp/s7a/r40) two kinds of cells escaped the chain and were each fitted as
+   a lamp 10–16 m away: the last sliver before the frame wall (its pair fails the fill
+   test or, thresholded in part, the alignment; ``louvre_end_gap_tol``: it joins at the
+   chain's own blade gap, outline left out) and cells cut short by the image border
+   (``louvre_border_clip``). Accepted false detections inside model_4 openings 59 → 23,
+   precision 0.7625 → 0.8674, fused lamps 20 → 15, no true sighting lost (s7f's note).
    Not in the paper (``thin_outline_max_width_px``, default 10 px; 0 disables): a blob
    whose minimum-area rectangle is at most that wide gets as its outline the closed
    iso-contours of the box-filtered frame at the emitter-edge level that the sub-pixel
@@ -311,6 +317,23 @@ Alternated frame by frame in one process (2 cores shared with other jobs, load �
 frames 84–97 ×0.58, frames 6–15 ×0.72 (640×480) and ×0.84 (800×600; the recessed-emitter fit
 of model_4, scipy's finite-difference LM, is left as it was). What remains is mostly PnP:
 the blob loop is 54 % of the stage, OpenCV's LM refinement alone 9 %.
+Second pass (issue 10, s7d), the same tables (``assert_frame_equal(check_exact=True)`` on every
+frame of lab seed 303 (120 frames) and demo seed 303 (150) at 640×480, lab seed 303 (40) at
+800×600 and office seed 101 (40), old module loaded under another name): the mask's passes
+(opening, contours, components) in the padded box of its pixels (:func:`find_blobs`); labels
+without OpenCV's statistics and ``minAreaRect`` of the rows' end pixels
+(:func:`thin_saturated_components`); OpenCV's histogram and ``cv2.compare`` (:func:`bright_mask`);
+Algorithm 1's loop in numba (:func:`lampflow.polyfit._reduce_nb`); the recessed-emitter fit
+with the outline's side geometry computed once and its element-wise tail in numba
+(:func:`_recessed_outline_fn`) and ``least_squares`` replaced by the same MINPACK call with the
+same finite differences (:func:`_lm_2point`); louvre figures only for contours with a
+neighbour; no ``np.roll`` / ``np.clip`` / pandas column selection on the hot path; the str
+columns built as such. One exception to bit-identity: the in-image fraction of a border-cut
+hypothesis of a convex polygon is clipped in floats (:func:`_convex_inside_fraction`), equal to
+shapely's to < 1e-12 (it is only compared with ``border_min_inside_frac``). Alternated frame by
+frame in one process (``/tmp/s7d/cmp.py``, 2 cores shared, load 8–10): lab 640×480 93.9 →
+65.8 ms/frame (×0.70), demo 80.4 → 45.0 (×0.56), lab 800×600 ×0.63, office ×0.71. Left: OpenCV's ``solvePnPRefineLM`` (~10 % of the lab stage), the horizontal-emitter LMs
+(MINPACK calling back into numpy + ``cv2.projectPoints``), the sub-pixel corners.
 
 Angles of a hypothesis, from ``T_C_O = [R | t]`` (camera ← lamp), with
 ``n = R[:, 2]`` the lamp's emission direction (+z_O, towards the floor) in the
@@ -396,6 +419,7 @@ import math
 from typing import Any
 
 import cv2
+import numba
 import numpy as np
 import pandas as pd
 from scipy.ndimage import uniform_filter1d
@@ -406,6 +430,11 @@ from shapely.geometry import box as shapely_box
 
 from lampflow.polyfit import fit_polygon, polygon_alternatives, refine_polygon_sides, signed_area
 from lampflow.transforms import POSE_COLUMNS
+
+# numba's on-disk cache records the module's name and imports it again when loading: cache only
+# for the package's own module (a copy loaded under another name, e.g. for an A/B comparison,
+# compiles in memory instead of failing on a cache written under another name)
+_NB_CACHE = __name__.startswith("lampflow.")
 
 COLUMNS = (["blob_id", "hyp_id", "model_id", "k", "corners_px", "blob_area_px",
             "bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1"] + list(POSE_COLUMNS)
@@ -434,6 +463,8 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "louvre_max_depth_ratio": 1.5,
     "louvre_max_gap_depth": 4.0,
     "louvre_min_fill": 0.15,
+    "louvre_end_gap_tol": 0.25,
+    "louvre_border_clip": 0.3,
     "recessed_emitters": True,
     "recess_min_cells": 3,
     "lip_emitters": False,
@@ -478,7 +509,10 @@ def smoothed_histogram(image: np.ndarray, hist_smooth: int = 11) -> np.ndarray:
     Returns (256,) float64 with mean 1 before smoothing.
     """
     img = np.asarray(image)
-    f = np.bincount(img.ravel(), minlength=256)[:256].astype(float)
+    if img.dtype == np.uint8 and img.ndim == 2:     # OpenCV's histogram: the same counts, ~3x faster
+        f = cv2.calcHist([np.ascontiguousarray(img)], [0], None, [256], [0, 256]).ravel().astype(float)
+    else:
+        f = np.bincount(img.ravel(), minlength=256)[:256].astype(float)
     F = f * 256.0 / img.size
     if hist_smooth <= 1:
         return F
@@ -580,8 +614,9 @@ def bright_mask(frame: np.ndarray, box_kernel: int = 3, hist_smooth: int = 11,
     F_hat = smoothed_histogram(smooth, hist_smooth)
     t_lower, t_upper = histogram_thresholds(F_hat, b_upper, b_lower, max(int(hist_smooth), 1))
     t_peak = peak_threshold(F_hat, t_lower, b_lower)
-    mask = np.where(smooth >= t_upper, 255, 0).astype(np.uint8)
-    peak = np.where(smooth >= max(t_peak, int(peak_min_level)), 255, 0).astype(np.uint8)
+    # cv2.compare: the same 0/255 images as np.where(smooth >= level, 255, 0), ~30x faster
+    mask = cv2.compare(smooth, int(t_upper), cv2.CMP_GE)
+    peak = cv2.compare(smooth, int(max(t_peak, int(peak_min_level))), cv2.CMP_GE)
     return mask, peak, t_lower, t_upper, t_peak
 
 
@@ -603,19 +638,40 @@ def thin_saturated_components(mask: np.ndarray, opened: np.ndarray, peak_mask: n
     out = np.zeros_like(mask)
     if max_width_px <= 0:
         return out
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    lost = np.bincount(labels[(mask > 0) & (opened == 0)], minlength=n) if n > 1 else np.zeros(n, int)
+    # labels only (cv2.connectedComponentsWithStats took ~4x as long); the box and pixel count
+    # of the few components that lost pixels and are saturated are taken below
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    if n <= 1:
+        return out
+    lost = np.bincount(labels[(mask > 0) & (opened == 0)], minlength=n)
     sat = (np.bincount(labels[(np.asarray(peak_mask) > 0) & (mask > 0)], minlength=n) > 0
            if peak_mask is not None else np.ones(n, bool))
-    for i in range(1, n):
-        x, y, w, h, area = stats[i]
-        if area < min_area_px or not lost[i] or not sat[i] or max(w, h) < min_aspect:
+    cand = np.flatnonzero((lost > 0) & sat)
+    cand = set(cand[cand > 0].tolist())
+    if not cand:
+        return out
+    # a component's box is that of its outer contour (one per 8-connected component)
+    contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    for c in contours:
+        i = int(labels[c[0, 0, 1], c[0, 0, 0]])
+        if i not in cand:
             continue
-        ys, xs = np.nonzero(labels[y:y + h, x:x + w] == i)
-        (_, _), (a, b), _ = cv2.minAreaRect(np.column_stack([xs, ys]).astype(np.float32))
+        x, y, w, h = cv2.boundingRect(c)
+        comp = labels[y:y + h, x:x + w] == i
+        if np.count_nonzero(comp) < min_area_px or max(w, h) < min_aspect:
+            continue
+        # minAreaRect of the pixel centres: of the rows' end pixels (the same hull, so the same
+        # rectangle; raster order, a row's single pixel once), not of all of them
+        rows = np.flatnonzero(comp.any(axis=1))
+        sub = comp[rows]
+        left, right = sub.argmax(axis=1), w - 1 - sub[:, ::-1].argmax(axis=1)
+        keep = np.ones(2 * len(rows), bool)
+        keep[1::2] = right != left
+        pts = np.column_stack([np.column_stack([left, right]).ravel(), np.repeat(rows, 2)])[keep]
+        (_, _), (a, b), _ = cv2.minAreaRect(pts.astype(np.float32))
         wid, length = min(a, b) + 1.0, max(a, b) + 1.0
         if wid <= max_width_px and length >= min_aspect * wid:
-            out[y:y + h, x:x + w] |= (labels[y:y + h, x:x + w] == i).astype(np.uint8)
+            out[y:y + h, x:x + w] |= comp.astype(np.uint8)
     return out
 
 
@@ -841,7 +897,8 @@ def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np
 
 def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, align_min: float = 0.75,
                   max_depth_ratio: float = 1.5, max_gap_depth: float = 4.0,
-                  min_fill: float = 0.15) -> list[tuple[int, int]]:
+                  min_fill: float = 0.15, end_gap_tol: float = 0.0, border_clip: float = 0.0,
+                  shape: tuple[int, int] | None = None, ends: list | None = None) -> list[tuple[int, int]]:
     """Pairs ``(i, j)`` of contours that are neighbouring cells of one louvre.
 
     The cells of a louvred luminaire are pieces of one emitter cut by parallel blades:
@@ -870,6 +927,32 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
       views of tests/test_candidates.py; two lamps 1.2 / 1.6 m apart: 0.24 / 0.19,
       so this only drops far-apart specks).
 
+    ``border_clip`` > 0 (with ``shape``, the frame's (H, W)): in a pair with a contour
+    touching the image border, the border cuts that cell short, so the alignment is taken
+    against the shorter facing side (the cut cell lies along its neighbour's), if both are
+    thin across the chain: thickness ≤ ``border_clip`` × the longer facing side (cells near
+    the cut-off: ≤ 0.28 on the r40 route; two lamps' blobs, one cut by the border: 0.46,
+    r40 frame 259, merged at 0.5), and the cut cell's end away from the border lines up with
+    its neighbour's (within 1 − ``align_min`` of the longer side; a lamp and a lit patch at
+    the border, r40 frame 333, were merged without this). Such a pair joins a chain started
+    by pairs that pass without this rule, never starts one (two single lamps of a row at
+    grazing view, one cut by the border: benchmark office s202 frame 19). r40 route, L006
+    at the right edge: cells 5–42 px long failed the alignment at 0.29–0.74.
+
+    ``end_gap_tol`` > 0: a chain is extended past its end cell ``e`` (neighbour ``p`` in
+    the chain, direction ``u`` = p → e) by a contour ``s`` beyond it whose gap to ``e`` is
+    the chain's own blade gap ``g(p, e)`` within ``end_gap_tol`` × it + 1 px, whose
+    extent across ``u`` lies within ``e``'s (≥ ``align_min`` of its own) and whose depth
+    along ``u`` is at most ``max_depth_ratio`` × ``e``'s + 1 px. That is the last cell
+    before the cut-off: a 1–2 px sliver of reflector seen between the last blade and the
+    frame wall, whose pair with ``e`` fails the fill test (its pixel-centre contour has
+    almost no area) or, thresholded only in part, the alignment; left alone it is a blob
+    of its own fitted as a whole lamp 10–16 m away (r40 route: 13 of the 60 accepted false
+    detections in model_4 openings of lamps wholly in view). Equal gaps are what a louvre's
+    regular blade pitch gives and two separate lamps do not. These pairs ``(e, s)`` are
+    returned with the others, or appended to ``ends`` when a list is given (so that
+    :func:`find_blobs` can absorb ``s`` without adding its partial outline to the blob's).
+
     A chain starts from two saturated contours that pass; an unsaturated one (a thin or
     dim cell at the chain's far end, below the saturated-core level) joins only through a
     passing pair with a chain member. So a single-contour emitter and a lit housing side
@@ -886,21 +969,29 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
     lo = np.array([h.min(0) for h in hulls])
     hi = np.array([h.max(0) for h in hulls])
     size = (hi - lo).max(1) + 1.0
-    cen = []
-    for h in hulls:
-        mo = cv2.moments(h.astype(np.float32).reshape(-1, 1, 2))    # (n, 2) would be read as an image
-        cen.append([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]] if mo["m00"] > 0 else h.mean(0))
-    cen = np.asarray(cen)
-    areas = np.array([cv2.contourArea(contours[i]) for i in idx])
-    # a contour's own thickness: the short side of its minimum-area rectangle (+1 px for
-    # the pixel squares), not its extent along u, which grows with the skew
-    thin = np.array([min(cv2.minAreaRect(h.astype(np.float32).reshape(-1, 1, 2))[1]) + 1.0 for h in hulls])
-    polys = [MultiPoint(h).convex_hull for h in hulls]     # a point or segment when degenerate
+    clip = np.zeros(len(hulls), bool)      # touching the image border (border_clip)
+    if border_clip > 0 and shape is not None:
+        clip = (lo <= 0).any(1) | (hi[:, 0] >= shape[1] - 1) | (hi[:, 1] >= shape[0] - 1)
     # bounding boxes closer than the largest gap allowed (gap_ratio × the larger box side)
     bgap = np.maximum(np.maximum(lo[None] - hi[:, None], lo[:, None] - hi[None]), 0).max(-1)
     near = bgap <= gap_ratio * 1.5 * np.minimum(size[:, None], size[None]) + 1.0     # w ≤ √2 · box side
-    pairs = []
-    for a, b in zip(*np.nonzero(np.triu(near, 1))):
+    near_pairs = list(zip(*np.nonzero(np.triu(near, 1))))
+    # the per-contour figures below only for contours of a near pair (the same values; most
+    # contours of a frame have no neighbour, and these calls were most of this function's time)
+    used = sorted({int(i) for pr in near_pairs for i in pr})
+    cen = np.zeros((len(hulls), 2))
+    areas, thin, polys = np.zeros(len(hulls)), np.zeros(len(hulls)), [None] * len(hulls)
+    for j in used:
+        h = hulls[j]
+        mo = cv2.moments(h.astype(np.float32).reshape(-1, 1, 2))    # (n, 2) would be read as an image
+        cen[j] = [mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]] if mo["m00"] > 0 else h.mean(0)
+        areas[j] = cv2.contourArea(contours[idx[j]])
+        # a contour's own thickness: the short side of its minimum-area rectangle (+1 px for
+        # the pixel squares), not its extent along u, which grows with the skew
+        thin[j] = min(cv2.minAreaRect(h.astype(np.float32).reshape(-1, 1, 2))[1]) + 1.0
+        polys[j] = MultiPoint(h).convex_hull     # a point or segment when degenerate
+    pairs, gaps, relaxed = [], {}, set()
+    for a, b in near_pairs:
         u = cen[b] - cen[a]
         L = np.hypot(*u)
         if L <= 0:
@@ -913,7 +1004,17 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
         w_a, w_b = np.ptp(na) + 1.0, np.ptp(nb) + 1.0
         t_a, t_b = np.ptp(ua) + 1.0, np.ptp(ub) + 1.0
         overlap = min(na.max(), nb.max()) - max(na.min(), nb.min()) + 1.0
-        if not (overlap >= align_min * max(w_a, w_b)
+        # a cell cut short by the image border: both thin across the chain (cells, not
+        # lamps' blobs), and the cut cell's other end lines up with its neighbour's
+        cut = (clip[a] or clip[b]) and max(thin[a], thin[b]) <= border_clip * max(w_a, w_b)
+        for c, nc, no in ((a, na, nb), (b, nb, na)):
+            if cut and clip[c]:
+                hc = hulls[c]
+                on_b = (hc <= 0).any(1) | (hc[:, 0] >= shape[1] - 1) | (hc[:, 1] >= shape[0] - 1)
+                at_max = nc[on_b].mean() > 0.5 * (nc.max() + nc.min())    # the border end of c along n
+                free_c, free_o = (nc.min(), no.min()) if at_max else (nc.max(), no.max())
+                cut = abs(free_c - free_o) <= (1.0 - align_min) * max(w_a, w_b)
+        if not (overlap >= align_min * (min(w_a, w_b) if cut else max(w_a, w_b))
                 and t_a <= max_depth_ratio * w_a and t_b <= max_depth_ratio * w_b):
             continue
         # gap: distance between the hulls (pixel centres, so −1 px); not along u, since in
@@ -926,9 +1027,12 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
         fill = (areas[a] + areas[b]) / max(MultiPoint(np.vstack([hulls[a], hulls[b]])).convex_hull.area, 1.0)
         if fill >= min_fill and g <= max_gap_depth * max(thin[a], thin[b]):
             pairs.append((idx[a], idx[b]))
+            gaps[a, b] = gaps[b, a] = g
+            if cut and overlap < align_min * max(w_a, w_b):
+                relaxed.add((idx[a], idx[b]))       # only through the border rule: joins, never starts, a chain
     # a chain starts from saturated cells paired with each other; unsaturated contours
     # join only through a pair with a chain member (breadth first)
-    chain = {i for p in pairs if peak[p[0]] and peak[p[1]] for i in p}
+    chain = {i for p in pairs if peak[p[0]] and peak[p[1]] and p not in relaxed for i in p}
     grown = True
     while grown:
         grown = False
@@ -936,7 +1040,62 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
             if (a in chain) != (b in chain):
                 chain |= {a, b}
                 grown = True
-    return [p for p in pairs if p[0] in chain and p[1] in chain]
+    out = [p for p in pairs if p[0] in chain and p[1] in chain]
+    if end_gap_tol > 0 and out:
+        more = _louvre_chain_ends(out, idx, hulls, cen, polys, gaps, near_pairs, align_min,
+                                  max_depth_ratio, end_gap_tol)
+        if ends is not None:
+            ends += more
+        else:
+            out += more
+    return out
+
+
+def _louvre_chain_ends(chain_pairs, idx, hulls, cen, polys, gaps, near_pairs, align_min, max_depth_ratio,
+                       end_gap_tol) -> list[tuple[int, int]]:
+    """:func:`louvre_groups`' ``end_gap_tol`` step: pairs (contour indices) that extend the
+    chains ``chain_pairs`` past an end cell by a contour at the chain's own blade gap."""
+    pos = {i: j for j, i in enumerate(idx)}         # contour index -> hull index
+    nbr: dict[int, set] = {}
+    for a, b in chain_pairs:
+        nbr.setdefault(pos[a], set()).add(pos[b])
+        nbr.setdefault(pos[b], set()).add(pos[a])
+    near: dict[int, set] = {}
+    for a, b in near_pairs:
+        near.setdefault(int(a), set()).add(int(b))
+        near.setdefault(int(b), set()).add(int(a))
+    added, grown = [], True
+    while grown:
+        grown = False
+        for e in list(nbr):
+            for p in list(nbr[e]):
+                if (p, e) not in gaps:
+                    continue
+                u = cen[e] - cen[p]
+                L = np.hypot(*u)
+                if L <= 0:
+                    continue
+                u /= L
+                n = np.array([-u[1], u[0]])
+                pe = hulls[e] - cen[e]
+                ne, te = pe @ n, np.ptp(pe @ u) + 1.0
+                for s in near.get(e, ()):
+                    if s in nbr or (cen[s] - cen[e]) @ u <= 0:     # in a chain / not beyond e
+                        continue
+                    g = max(polys[e].distance(polys[s]) - 1.0, 0.0)
+                    if abs(g - gaps[p, e]) > end_gap_tol * gaps[p, e] + 1.0:
+                        continue
+                    ps = hulls[s] - cen[e]
+                    ns = ps @ n
+                    overlap = min(ne.max(), ns.max()) - max(ne.min(), ns.min()) + 1.0
+                    if overlap < align_min * (np.ptp(ns) + 1.0) or np.ptp(ps @ u) + 1.0 > max_depth_ratio * te + 1.0:
+                        continue
+                    nbr[s] = {e}
+                    nbr[e].add(s)
+                    gaps[e, s] = gaps[s, e] = g
+                    added.append((idx[e], idx[s]))
+                    grown = True
+    return added
 
 
 def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: float = 6,
@@ -971,6 +1130,20 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
     ``cv2.contourArea``), ``bbox`` (x0, y0, x1, y1) px, ``peak`` (bool).
     """
     m = (np.asarray(mask) > 0).astype(np.uint8)
+    # Work in the box of the mask's pixels, padded by more than the opening's and the merge
+    # dilation's reach, origin even: the opening, the contours (offset back to frame px) and
+    # the components are those of the whole frame (zeros outside the box; an even origin keeps
+    # OpenCV's 2x2-block labelling order), at a fraction of the full-frame passes.
+    bx, by, bw, bh = cv2.boundingRect(m)
+    if bw == 0 or bh == 0:
+        return []
+    pad = max(int(opening_kernel or 1), int(math.ceil(merge_distance_px or 0))) + 2
+    H, W = m.shape
+    rx0, ry0 = max(bx - pad, 0) & ~1, max(by - pad, 0) & ~1
+    rx1, ry1 = min(bx + bw + pad, W), min(by + bh + pad, H)
+    m = np.ascontiguousarray(m[ry0:ry1, rx0:rx1])
+    if peak_mask is not None:
+        peak_mask = np.asarray(peak_mask)[ry0:ry1, rx0:rx1]
     if opening_kernel and opening_kernel > 1:
         n = int(opening_kernel)
         # elliptic when odd (3: a cross), square when even (OpenCV's 2×2 "ellipse" is an L)
@@ -985,13 +1158,16 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return []
+    # the same contours in box coordinates (for the box's images below) and in frame px
+    contours_box = contours
+    contours = tuple(c + np.array([rx0, ry0], dtype=c.dtype) for c in contours_box)
     if peak_mask is not None:
         # regions (8-connected, like the contours) that hold a peak pixel
         n_lab, regions = cv2.connectedComponents(m, connectivity=8)
         has_peak = np.zeros(n_lab, bool)
         has_peak[np.unique(regions[(np.asarray(peak_mask) > 0) & (m > 0)])] = True
         has_peak[0] = False
-        peak = [bool(has_peak[regions[c[0, 0, 1], c[0, 0, 0]]]) for c in contours]
+        peak = [bool(has_peak[regions[c[0, 0, 1], c[0, 0, 0]]]) for c in contours_box]
     else:
         peak = [True] * len(contours)
     if merge_distance_px and merge_distance_px > 0:
@@ -1003,15 +1179,21 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
             if not idx:
                 continue
             sub = np.zeros_like(m)
-            cv2.drawContours(sub, [contours[i] for i in idx], -1, 1, cv2.FILLED)
+            cv2.drawContours(sub, [contours_box[i] for i in idx], -1, 1, cv2.FILLED)
             _, labels = cv2.connectedComponents(cv2.dilate(sub & m, ker))
             for i in idx:
-                c = contours[i]
+                c = contours_box[i]
                 group[i] = (flag, int(labels[c[0, 0, 1], c[0, 0, 0]]))
     else:
         group = [(pk, i) for i, pk in enumerate(peak)]
     if louvre is not None:
-        pairs = louvre_groups(contours, peak, **louvre)
+        ends: list = []
+        pairs = louvre_groups(contours, peak, **louvre, shape=(H, W), ends=ends)     # frame px, as the contours
+        # a sliver at a chain's end (louvre_groups' end_gap_tol) joins the chain's group but is
+        # left out of its outline: thresholded in part, it would skew the chain's hull (r40
+        # frame 221: model_4 reprojection 1.4 -> 9.7 px); it no longer makes a blob of its own
+        absorbed = {s for _, s in ends}
+        pairs = pairs + ends
         if pairs:
             # union of the distance groups and the louvre pairs (scipy's connected components)
             from scipy.sparse import coo_matrix
@@ -1025,9 +1207,13 @@ def find_blobs(mask: np.ndarray, opening_kernel: int = 3, merge_distance_px: flo
             for g in group:
                 comp_peak[comp[keys[g]]] |= g[0]
             group = [(bool(comp_peak[comp[keys[g]]]), int(comp[keys[g]])) for g in group]
+    else:
+        absorbed = set()
     blobs = []
     for g in sorted(set(group)):
-        members = [c for c, gi in zip(contours, group) if gi == g]
+        members = [c for i, (c, gi) in enumerate(zip(contours, group)) if gi == g and i not in absorbed]
+        if not members:
+            continue
         centres = np.concatenate([c.reshape(-1, 2) for c in members]).astype(float)
         x, y, w, h = cv2.boundingRect(centres.astype(np.int32))
         # The outline of the blob's pixel *squares*, not of their centres, which lie
@@ -1099,6 +1285,16 @@ def _crop_padded(img: np.ndarray, x0: int, y0: int, shape: tuple[int, int]) -> n
 
 
 # --------------------------------------------------------------------------- poses
+def _roll_rows(a: np.ndarray, s: int) -> np.ndarray:
+    """``np.roll(a, -s, axis=0)`` (row ``i`` of the result is row ``i + s``): the same array, without
+    np.roll's overhead (~8 µs a call, ~100 calls per frame on 4-row polygons)."""
+    n = len(a)
+    if n == 0:
+        return a.copy()
+    s %= n
+    return np.concatenate((a[s:], a[:s]))
+
+
 def order_like_emitter(poly_px: np.ndarray) -> np.ndarray:
     """Order an image polygon like a projected emitter seen from below.
 
@@ -1123,7 +1319,7 @@ def truncated_by_border(poly_px: np.ndarray, width: int, height: int, margin_px:
     bottom edge) has no trustworthy shape. A corner merely touching is not a cut.
     """
     p = np.asarray(poly_px, float)
-    q = np.roll(p, -1, axis=0)
+    q = _roll_rows(p, 1)
     side = np.linalg.norm(q - p, axis=1)
     lo, hi_x, hi_y = -0.5 + margin_px, width - 0.5 - margin_px, height - 0.5 - margin_px
     on_border = (((p[:, 0] <= lo) & (q[:, 0] <= lo)) | ((p[:, 1] <= lo) & (q[:, 1] <= lo))
@@ -1140,11 +1336,11 @@ def border_cut_corners(poly_px: np.ndarray, width: int, height: int, margin_px: 
     along the neighbouring sides (see :func:`solve_horizontal_emitter_pose`, ``cut``).
     """
     p = np.asarray(poly_px, float)
-    q = np.roll(p, -1, axis=0)
+    q = _roll_rows(p, 1)
     lo, hi_x, hi_y = -0.5 + margin_px, width - 0.5 - margin_px, height - 0.5 - margin_px
     on = (((p[:, 0] <= lo) & (q[:, 0] <= lo)) | ((p[:, 1] <= lo) & (q[:, 1] <= lo))
           | ((p[:, 0] >= hi_x) & (q[:, 0] >= hi_x)) | ((p[:, 1] >= hi_y) & (q[:, 1] >= hi_y)))
-    return on | np.roll(on, 1)          # side i joins corners i and i+1
+    return on | _roll_rows(on, -1)          # side i joins corners i and i+1
 
 
 def inside_fraction(T_C_O: np.ndarray, corners_O: np.ndarray, camera) -> float:
@@ -1159,10 +1355,62 @@ def inside_fraction(T_C_O: np.ndarray, corners_O: np.ndarray, camera) -> float:
     if np.any(X[:, 2] <= 1e-6):
         return 0.0
     uv = X[:, :2] / X[:, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+    frac = _convex_inside_fraction(uv.tolist(), -0.5, -0.5, camera.width - 0.5, camera.height - 0.5)
+    if frac is not None:
+        return frac
     P = Polygon(uv).buffer(0)
     if P.area <= 0:
         return 0.0
     return float(P.intersection(shapely_box(-0.5, -0.5, camera.width - 0.5, camera.height - 0.5)).area / P.area)
+
+
+def _convex_inside_fraction(pts: list, x0: float, y0: float, x1: float, y1: float) -> float | None:
+    """Area fraction of a strictly convex polygon ``pts`` ([[u, v], …]) inside the box, by
+    Sutherland–Hodgman clipping and the shoelace formula, in floats: what
+    :func:`inside_fraction` computed with shapely (``buffer(0)``, ``intersection``: ~0.15 ms a call),
+    to rounding (the fraction is only compared with ``border_min_inside_frac``). None when the
+    polygon is not strictly convex (shapely decides then)."""
+    k = len(pts)
+    if k < 3:
+        return None
+    sign = 0.0
+    for i in range(k):
+        (ax, ay), (bx, by), (cx, cy) = pts[i], pts[(i + 1) % k], pts[(i + 2) % k]
+        c = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
+        if c == 0 or c * sign < 0:
+            return None
+        sign = c
+    # the turns all have one sign, but a polygon can wind twice (a star): the angles must sum to 2π
+    turn = 0.0
+    for i in range(k):
+        (ax, ay), (bx, by), (cx, cy) = pts[i], pts[(i + 1) % k], pts[(i + 2) % k]
+        turn += math.atan2((bx - ax) * (cy - by) - (by - ay) * (cx - bx), (bx - ax) * (cx - bx) + (by - ay) * (cy - by))
+    if abs(abs(turn) - 2 * math.pi) > 1e-6:
+        return None
+
+    def area(q):
+        return 0.5 * abs(sum(q[i][0] * q[(i + 1) % len(q)][1] - q[(i + 1) % len(q)][0] * q[i][1]
+                             for i in range(len(q))))
+    a0 = area(pts)
+    if a0 <= 0:
+        return None
+    q = [tuple(p) for p in pts]
+    for axis, lim, keep_below in ((0, x0, False), (0, x1, True), (1, y0, False), (1, y1, True)):
+        out = []
+        for i in range(len(q)):
+            p, r = q[i], q[(i + 1) % len(q)]
+            p_in = p[axis] <= lim if keep_below else p[axis] >= lim
+            r_in = r[axis] <= lim if keep_below else r[axis] >= lim
+            if p_in:
+                out.append(p)
+            if p_in != r_in:
+                f = (lim - p[axis]) / (r[axis] - p[axis])
+                c = (lim, p[1] + f * (r[1] - p[1])) if axis == 0 else (p[0] + f * (r[0] - p[0]), lim)
+                out.append(c)
+        q = out
+        if len(q) < 3:
+            return 0.0
+    return area(q) / a0
 
 
 def correspondence_shifts(model, k: int) -> list[int]:
@@ -1197,14 +1445,15 @@ def pose_angles(T_C_O: np.ndarray) -> tuple[float, float, float]:
     dist = float(np.linalg.norm(t))
     n = R[:, 2]
     ray = t / dist if dist > 0 else np.array([0.0, 0.0, 1.0])
-    tilt = math.degrees(math.asin(float(np.clip(-n @ ray, -1.0, 1.0))))
+    # min/max on the float, not np.clip (the same value, NaN included; np.clip's overhead on a scalar)
+    tilt = math.degrees(math.asin(min(max(float(-n @ ray), -1.0), 1.0)))
     roll = math.degrees(math.atan2(float(n[0]), float(n[1])))
     return dist, roll, tilt
 
 
 def off_axis_deg(T_C_O: np.ndarray) -> float:
     """Angle (deg) between the lamp's emission direction reversed (−n) and the optical axis +z_C."""
-    return math.degrees(math.acos(float(np.clip(-T_C_O[2, 2], -1.0, 1.0))))
+    return math.degrees(math.acos(min(max(-float(T_C_O[2, 2]), -1.0), 1.0)))
 
 
 def _pose(rvec, tvec) -> np.ndarray:
@@ -1231,7 +1480,15 @@ def solve_emitter_pose(corners_O: np.ndarray, corners_px: np.ndarray,
 def reprojection_rms(T_C_O: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, camera) -> float:
     """RMS distance (px) between ``corners_px`` and the corners projected with ``T_C_O``."""
     proj = camera.project(T_C_O, corners_O)
-    return float(np.sqrt(np.mean(np.sum((proj - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
+    if len(proj) >= 8:      # numpy's pairwise summation
+        return float(np.sqrt(np.mean(np.sum((proj - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
+    # np.sqrt(np.mean(np.sum(d ** 2, axis=1))) in floats, the same operations in the same order
+    # (numpy sums < 8 elements left to right from 0): ~10 µs less on ~35 calls per frame
+    acc = 0.0
+    for (pu, pv), (cu, cv) in zip(proj.tolist(), np.reshape(corners_px, (-1, 2)).tolist()):
+        du, dv = pu - cu, pv - cv
+        acc += du * du + dv * dv
+    return math.sqrt(acc / len(proj))
 
 
 def solve_emitter_poses(corners_O: np.ndarray, corners_px: np.ndarray, camera,
@@ -1407,6 +1664,38 @@ def _lm(fun, x0: np.ndarray, jac, x_scale: np.ndarray, max_nfev: int) -> np.ndar
     return x
 
 
+def _lm_2point(fun, x0: np.ndarray, x_scale: np.ndarray, max_nfev: int) -> np.ndarray:
+    """``scipy.optimize.least_squares(fun, x0, method="lm", x_scale=x_scale, max_nfev=max_nfev).x``
+    (the default 2-point finite-difference Jacobian), bit for bit, without its wrapper: MINPACK's
+    ``lmder`` (:func:`_lm`) with the Jacobian that scipy's ``VectorFunction`` hands it —
+    ``approx_derivative(fun, x, method="2-point", f0=fun(x))``, unbounded: steps
+    ``h = √eps · sign(x) · max(1, |x|)`` (sign +1 at 0), columns ``(fun(x + h_i e_i) − f0) / dx_i``
+    with ``dx_i = (x_i + h_i) − x_i``, written out with the same operations — where ``f0`` is
+    taken from the last residual evaluation when MINPACK asks at the same point (the same value;
+    scipy caches it too). The wrapper's and approx_derivative's bookkeeping cost more than the
+    fits of :func:`refine_recessed_pose` themselves (tests/test_candidates.py checks this
+    against ``least_squares``)."""
+    rstep = np.finfo(np.float64).eps ** 0.5
+    last: list = [None, None]
+
+    def f(x):
+        r = np.atleast_1d(fun(x))
+        last[0], last[1] = np.array(x, float), r
+        return r
+
+    def jac(x):
+        x = np.array(x, float)
+        f0 = last[1] if last[0] is not None and np.array_equal(last[0], x) else np.atleast_1d(fun(x))
+        h = rstep * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
+        J_T = np.empty((x.size, f0.size))
+        for i in range(x.size):
+            x1 = x.copy()
+            x1[i] = x[i] + h[i]
+            J_T[i] = (np.atleast_1d(fun(x1)) - f0) / ((x[i] + h[i]) - x[i])
+        return J_T.T
+    return _lm(f, x0, jac, x_scale, max_nfev)
+
+
 def _horizontal_pose(R_C_W: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``T_C_O`` of a horizontal emitter facing down: ``x = (ψ, c_x, c_y, h)``, yaw and the
     emitter centre relative to the camera in world axes (:func:`solve_horizontal_emitter_pose`)."""
@@ -1438,6 +1727,7 @@ def _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, cut, margin_px):
     R_C_W = np.asarray(R_W_C, float).T
     rvec_CW = cv2.Rodrigues(np.ascontiguousarray(R_C_W))[0]
     m3 = np.asarray(corners_O, float)
+    n_whole = 2 * len(whole)
 
     def fun_jac(x):     # residuals and their analytic Jacobian (projectPoints' d(uv)/d(tvec))
         cz, sz = math.cos(x[0]), math.sin(x[0])
@@ -1449,23 +1739,27 @@ def _solve_horizontal_cut(corners_O, corners_px, camera, R_W_C, cut, margin_px):
         uv = uv.reshape(-1, 2)
         dP = J[:, 3:6].reshape(-1, 2, 3) @ R_C_W
         jac = np.concatenate([np.einsum("kab,kb->ka", dP, dX)[..., None], dP], axis=2)   # (k, 2, 4)
-        r, jr = [], []
-        for j in whole:
-            r += list(uv[j] - img[j])
-            jr += [jac[j, 0], jac[j, 1]]
+        # the whole corners' rows as one slice, the cut corners' two rows each (same values as
+        # appending row by row)
+        r, jr = np.zeros(2 * k), np.zeros((2 * k, 4))
+        r[:n_whole] = (uv[whole] - img[whole]).ravel()
+        jr[:n_whole] = jac[whole].reshape(-1, 4)
+        row = n_whole
         for j, a, n in lines:
-            u, v = uv[j]
-            r.append(0.0 if n is None else float((uv[j] - a) @ n))
-            jr.append(np.zeros(4) if n is None else n @ jac[j])
-            terms = [(u + 0.5, 0, 1.0), (W - 0.5 - u, 0, -1.0), (v + 0.5, 1, 1.0), (H - 0.5 - v, 1, -1.0)]
-            dist_in, axis, sgn = min(terms, key=lambda t: t[0])
+            u, v = float(uv[j, 0]), float(uv[j, 1])
+            if n is not None:
+                r[row] = float((uv[j] - a) @ n)
+                jr[row] = n @ jac[j]
+            # the nearest image edge: min() over (distance, axis, sign) by distance, first on ties
+            dist_in, axis, sgn = u + 0.5, 0, 1.0
+            for d_e, ax_e, s_e in ((W - 0.5 - u, 0, -1.0), (v + 0.5, 1, 1.0), (H - 0.5 - v, 1, -1.0)):
+                if d_e < dist_in:
+                    dist_in, axis, sgn = d_e, ax_e, s_e
             if dist_in - margin_px > 0:
-                r.append(dist_in - margin_px)
-                jr.append(sgn * jac[j, axis])
-            else:
-                r.append(0.0)
-                jr.append(np.zeros(4))
-        return np.asarray(r), np.asarray(jr)
+                r[row + 1] = dist_in - margin_px
+                jr[row + 1] = sgn * jac[j, axis]
+            row += 2
+        return r, jr
 
     fun_jac = _last_value(fun_jac)      # MINPACK asks for the Jacobian where it last evaluated
 
@@ -1527,7 +1821,10 @@ def camera_rotation_in_world(frame_poses, extrinsic=None) -> np.ndarray | None:
     if isinstance(frame_poses, pd.DataFrame):
         # numpy, not dropna / drop_duplicates / poses_from_table on the 1-row table: the same
         # values at ~1/20 of the pandas overhead (closing note of issue 10)
-        tq = frame_poses[list(POSE_COLUMNS)].to_numpy(float)
+        # the pose columns by position from one to_numpy (the same values as
+        # frame_poses[list(POSE_COLUMNS)].to_numpy(float), without pandas' column selection, ~0.6 ms)
+        cols = list(frame_poses.columns)
+        tq = np.asarray(frame_poses.to_numpy()[:, [cols.index(c) for c in POSE_COLUMNS]], float)
         tq = tq[~np.isnan(tq).any(axis=1)]
         if not len(tq):
             return None
@@ -1553,7 +1850,7 @@ def world_tilt_deg(T_C_O: np.ndarray, R_W_C: np.ndarray | None) -> float:
     if R_W_C is None:
         return float("nan")
     n_W = R_W_C @ T_C_O[:3, 2]
-    return math.degrees(math.acos(float(np.clip(-n_W[2], -1.0, 1.0))))
+    return math.degrees(math.acos(min(max(-float(n_W[2]), -1.0), 1.0)))
 
 
 # --------------------------------------------------------------------------- recessed emitters
@@ -1653,6 +1950,66 @@ def recessed_outline_px(T_C_O: np.ndarray, corners_O: np.ndarray, recess_m: floa
     return uv.reshape(-1, 2)
 
 
+@numba.njit(cache=_NB_CACHE, nogil=True)
+def _outline_corners_nb(X, k):
+    """The element-wise tail of :func:`recessed_outline_px` (from the side points ``X`` (2k, 3) in
+    the camera frame to the normalised corners (k, 2)), the same IEEE operations in the same
+    order as its numpy expressions (so the same bits; the matrix products stay numpy's).
+    Returns ``(ok, xy)``; ``ok`` False where that function returns None."""
+    xy = np.empty((k, 2))
+    for i in range(2 * k):
+        if X[i, 2] <= 1e-6:
+            return False, xy
+    la, lb, lc = np.empty(k), np.empty(k), np.empty(k)
+    for i in range(k):
+        u1, v1 = X[i, 0] / X[i, 2], X[i, 1] / X[i, 2]
+        u2, v2 = X[k + i, 0] / X[k + i, 2], X[k + i, 1] / X[k + i, 2]
+        la[i], lb[i], lc[i] = v1 - v2, u2 - u1, u1 * v2 - u2 * v1
+    q = np.empty((k, 3))
+    for j in range(k):
+        i = j - 1 if j > 0 else k - 1
+        pa, pb, pc = la[i], lb[i], lc[i]
+        q[j, 0] = pb * lc[j] - pc * lb[j]
+        q[j, 1] = pc * la[j] - pa * lc[j]
+        q[j, 2] = pa * lb[j] - pb * la[j]
+    for j in range(k):
+        if abs(q[j, 2]) < 1e-12:
+            return False, xy
+    for j in range(k):
+        xy[j, 0] = q[j, 0] / q[j, 2]
+        xy[j, 1] = q[j, 1] / q[j, 2]
+    return True, xy
+
+
+def _recessed_outline_fn(corners_O: np.ndarray, recess_m: float, camera):
+    """:func:`recessed_outline_px` (``undistorted=True``) of a fixed emitter as a function of the pose
+    alone, for the ~60 evaluations of one :func:`refine_recessed_pose`: the sides' geometry is
+    computed once, the pose-dependent part with the same numpy products and the element-wise
+    rest in :func:`_outline_corners_nb` — the same values, ~5x faster."""
+    P = np.asarray(corners_O, float)
+    k = len(P)
+    ax, ay = P[:, 0], P[:, 1]
+    nxt = np.r_[1:k, 0]
+    bx, by = ax[nxt], ay[nxt]
+    mx, my = by - ay, ax - bx
+    sgn = np.where(mx * (ax - ax.mean()) + my * (ay - ay.mean()) < 0, -1.0, 1.0)
+    mx, my = mx * sgn, my * sgn
+    S = np.stack([np.r_[ax, bx], np.r_[ay, by], np.zeros(2 * k)], axis=1)
+
+    def outline(T_C_O: np.ndarray) -> np.ndarray | None:
+        R, t = T_C_O[:3, :3], T_C_O[:3, 3]
+        c_O = -R.T @ t
+        z = np.where((c_O[0] - ax) * mx + (c_O[1] - ay) * my < 0, -recess_m, 0.0)
+        S[:k, 2] = z
+        S[k:, 2] = z
+        X = S @ R.T + t
+        ok, xy = _outline_corners_nb(X, k)
+        if not ok:
+            return None
+        return xy @ camera.K[:2, :2].T + camera.K[:2, 2]
+    return outline
+
+
 def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, recess_m: float,
                          camera) -> tuple[np.ndarray, float] | None:
     """Pose of a recessed emitter whose *lit outline* (:func:`recessed_outline_px`) fits ``corners_px``.
@@ -1671,15 +2028,17 @@ def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.n
         T[:3, 3] = x[3:]
         return T
 
+    outline = _recessed_outline_fn(corners_O, recess_m, camera)     # = recessed_outline_px(·, undistorted=True)
+
     def res(x):
-        q = recessed_outline_px(pose(x), corners_O, recess_m, camera, undistorted=True)
+        q = outline(pose(x))
         return np.full(obs.size, 1e3) if q is None else (q - obs).ravel()
 
     if recessed_outline_px(T0, corners_O, recess_m, camera) is None:
         return None
-    sol = least_squares(res, x0, method="lm", x_scale=np.r_[[0.05] * 3, [0.05 * max(abs(T0[2, 3]), 0.1)] * 3],
-                        max_nfev=20)       # ≈ 60 outline evaluations with the 2-point Jacobian
-    T = pose(sol.x)
+    x = _lm_2point(res, x0, np.r_[[0.05] * 3, [0.05 * max(abs(T0[2, 3]), 0.1)] * 3],
+                   20)       # ≈ 60 outline evaluations with the 2-point Jacobian
+    T = pose(x)
     q = recessed_outline_px(T, corners_O, recess_m, camera)
     if q is None or not T[2, 3] > 0:
         return None
@@ -1815,7 +2174,8 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
     louvre = None if not p["louvre_merge"] else {
         "gap_ratio": float(p["louvre_gap_ratio"]), "align_min": float(p["louvre_align_min"]),
         "max_depth_ratio": float(p["louvre_max_depth_ratio"]),
-        "max_gap_depth": float(p["louvre_max_gap_depth"]), "min_fill": float(p["louvre_min_fill"])}
+        "max_gap_depth": float(p["louvre_max_gap_depth"]), "min_fill": float(p["louvre_min_fill"]),
+        "end_gap_tol": float(p["louvre_end_gap_tol"]), "border_clip": float(p["louvre_border_clip"])}
     blobs = find_blobs(mask, int(p["opening_kernel"]), float(p["merge_distance_px"]),
                        peak if p["require_peak"] else None, float(p["thin_max_width_px"]),
                        float(p["thin_min_aspect"]), float(p["min_blob_area_px"]), louvre)
@@ -1900,7 +2260,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
             p_blob = p
             if p["max_reproj_rel"] > 0:     # reprojection tolerance growing with the polygon's size
                 q = polys[ks[0]]
-                longest = float(np.max(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
+                longest = float(np.max(np.linalg.norm(_roll_rows(q, 1) - q, axis=1)))
                 p_blob = {**p, "max_reproj_px": max(float(p["max_reproj_px"]), float(p["max_reproj_rel"]) * longest)}
             solved: dict[tuple, tuple] = {}     # models with identical emitters share their PnP
             for model in models:
@@ -1918,7 +2278,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                 # a flush emitter behind a bezel lip: the polygon is its outline seen past the lip
                 lip_m = lip[model.id] if rec == 0 and cut_k is None else 0.0
                 for s in model_shifts[model.id]:
-                    img = np.roll(polys[k], -s, axis=0)     # emitter corner j ↔ image corner j+s
+                    img = _roll_rows(polys[k], s)     # emitter corner j ↔ image corner j+s
                     cache_key = (corners_O.tobytes(), rec, lip_m, s)
                     if cache_key not in solved:
                         # Of the pose solutions of this correspondence keep the one that
@@ -1926,7 +2286,7 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                         best = None
                         if cut_k is not None:   # cut by the border: the horizontal-emitter fit only
                             g = solve_horizontal_emitter_pose(corners_O, img, camera, R_W_C,
-                                                              cut=np.roll(cut_k, -s),
+                                                              cut=_roll_rows(cut_k, s),
                                                               margin_px=float(p["border_margin_px"]))
                             sols = [g] if g is not None else []
                         else:
@@ -2044,8 +2404,9 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
         return {"candidates": df.astype({c: _dtype(c) for c in COLUMNS})}
     # column by column with the final dtypes: the same table as DataFrame(rows).astype(...),
     # without pandas inferring object columns first (~8 ms/frame; closing note of issue 10)
+    # (the str columns built as such: the same column as Series(…, dtype=object).astype("str"), ~2.5x faster)
     df = pd.DataFrame({c: (np.array([r[c] for r in rows], dtype=_dtype(c)) if _dtype(c) != "str"
-                           else pd.Series([r[c] for r in rows], dtype=object).astype("str")) for c in COLUMNS})
+                           else pd.Series([str(r[c]) for r in rows], dtype="str")) for c in COLUMNS})
     return {"candidates": df}
 
 

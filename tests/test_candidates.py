@@ -620,6 +620,64 @@ def test_louvre_groups_pairs_cells_not_lamps():
     assert louvre_groups(uneven, [True, True]) == []
 
 
+# camera 1.5 m from a model_4 at (elevation, azimuth from the lamp's long axis) deg, a few
+# degrees above the louvre's cut-off: the last cell before the frame wall is a 1–2 px sliver
+# of lit reflector (the r40 route's frames 10, 102, 105, 221: 13 accepted false lamps)
+SLIVER_VIEWS = [(26.0, 0.0), (28.0, 15.0), (32.0, 15.0)]
+
+
+@pytest.mark.parametrize("el_az", SLIVER_VIEWS)
+def test_louvre_end_sliver_joins_its_chain_not_a_far_lamp(catalogue, el_az):
+    from shapely.geometry import Polygon
+    model = catalogue["model_4"]
+    el, az = np.radians(el_az)
+    d = 1.5
+    cam_W = [-d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), 2.5 - d * np.sin(el)]
+    T_true = lamp_pose_C(cam_W)
+    img = render_recessed([(model, T_true)])
+    opening = Polygon(CAM800.project(T_true, model.emitter_corners)).buffer(2.0)
+
+    def blobs_and_far(params):
+        df = detect_candidates(img, CAM800, catalogue, params)["candidates"]
+        big = df[df.blob_area_px >= DEFAULT_PARAMS["min_blob_area_px"]]
+        far = big[big.kept & (big.distance_m > 1.5 * d)]
+        return big, far
+
+    # without the step the sliver is a blob of its own, fitted as a lamp 6–13 m away
+    old, old_far = blobs_and_far({"louvre_end_gap_tol": 0.0})
+    assert old.blob_id.nunique() == 2 and len(old_far)
+    new, new_far = blobs_and_far({})
+    assert new.blob_id.nunique() == 1 and len(new_far) == 0
+    # the one blob is the chain of cells the old code found, inside the lamp's opening
+    for col in ("bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1", "blob_area_px"):
+        assert new[col].iloc[0] == old[old.blob_area_px == old.blob_area_px.max()][col].iloc[0]
+    hull = Polygon(json.loads(new[new.model_id == "model_1"].corners_px.iloc[0]))     # the blob's fitted quad
+    assert hull.intersection(opening).area >= 0.95 * hull.area
+
+
+def test_louvre_cells_cut_by_the_image_border_pair_but_lamps_do_not():
+    def quad(pts):
+        return np.array(pts, np.int32).reshape(-1, 1, 2)
+    # skewed cells (5 px thick, 19 px pitch) running into the right border of a 640×480 frame,
+    # cut to 17–56 px as on the r40 route (frame 493): unequal, so the plain alignment fails
+    cells = [quad([[622 - 13 * i, 280 + 19 * i], [639, 280 + 19 * i], [639, 285 + 19 * i],
+                   [622 - 13 * i, 285 + 19 * i]]) for i in range(4)]
+    assert set(louvre_groups(cells, [True] * 4)) == {(2, 3)}
+    clip = {"border_clip": 0.3, "shape": (480, 640)}
+    assert set(louvre_groups(cells, [True] * 4, **clip)) == {(0, 1), (1, 2), (2, 3)}
+    # ... joining the chain that (2, 3) starts; two cut contours alone start none (two lamps of
+    # a row at grazing view, one cut by the border: benchmark office s202 frame 19)
+    assert louvre_groups(cells[:2], [True] * 2, **clip) == []
+    # the same cells 10 px inside the frame are not cut: only the plain test
+    assert set(louvre_groups([c - [10, 0] for c in cells], [True] * 4, **clip)) == {(2, 3)}
+    # a lamp's band and a lit patch at the border (frame 333), a lamp's blob cut by the border
+    # beside a lamp (frame 259): not cells
+    band, patch = quad([[380, 100], [639, 100], [639, 140], [380, 140]]), quad([[560, 200], [639, 200], [639, 300], [560, 300]])
+    assert louvre_groups([band, patch], [True, True], **clip) == []
+    cut_lamp, lamp = quad([[0, 84], [242, 84], [242, 130], [0, 130]]), quad([[330, 60], [410, 60], [410, 237], [330, 237]])
+    assert louvre_groups([cut_lamp, lamp], [True, True], **clip) == []
+
+
 # ------------------------------------------------------------------ thin far lamps, lamps cut by the border
 def render_exposed(polys_px, gain=600.0, blur_px=1.0, shape=(480, 640), seed=0):
     """Noisy frame (grey 70 ± 8) with over-exposed emitters (``gain`` × coverage, 4×4 supersampled),
@@ -925,3 +983,121 @@ def test_lip_correction_on_a_glaring_emitter_behind_its_bezel(catalogue, model_i
 def emitter_lip_m_of(catalogue, model_id):
     from lampflow.stages.candidates import emitter_lip_m
     return emitter_lip_m(catalogue[model_id])
+
+
+def test_issue10_fast_paths_of_the_hot_functions_equal_their_references(catalogue):
+    # issue 10 (s7d): the faster forms of the stage's hot functions give the numbers of the code
+    # they replaced (kept here as the reference), on the inputs the stage gives them
+    from scipy.optimize import least_squares
+    from lampflow.stages.candidates import (_convex_inside_fraction, _lm_2point, _pose, _recessed_outline_fn,
+                                            _roll_rows, camera_rotation_in_world, inside_fraction,
+                                            recessed_outline_px, reprojection_rms, thin_saturated_components)
+    rng = np.random.default_rng(10)
+    # np.roll by concatenation
+    for n in range(5):
+        a = rng.normal(size=(n, 2))
+        for s in range(-5, 6):
+            assert np.array_equal(_roll_rows(a, s), np.roll(a, -s, axis=0))
+    # the recessed emitter's outline with the sides precomputed, and the LM without least_squares
+    m4 = catalogue["model_4"]
+    corners = np.asarray(m4.emitter_corners, float)
+    n_none = 0
+    for trial in range(300):
+        T = _pose(np.array([np.pi, 0, 0]) + rng.normal(size=3) * 0.5,
+                  [rng.normal(), rng.normal(), rng.uniform(-0.5, 6)])
+        ref = recessed_outline_px(T, corners, 0.04, CAM, undistorted=True)
+        got = _recessed_outline_fn(corners, 0.04, CAM)(T)
+        n_none += ref is None
+        assert (ref is None) == (got is None) and (ref is None or np.array_equal(ref, got))
+    assert 0 < n_none < 300
+    for trial in range(10):
+        T0 = _pose(np.array([np.pi, 0, 0]) + rng.normal(size=3) * 0.2, [rng.normal(), rng.normal(), rng.uniform(1, 5)])
+        obs = CAM.project(T0, corners)[:, :2] + rng.normal(size=(4, 2)) * 2.0
+        outline = _recessed_outline_fn(corners, 0.04, CAM)
+
+        def res(x):
+            T = np.eye(4)
+            T[:3, :3] = cv2.Rodrigues(x[:3])[0]
+            T[:3, 3] = x[3:]
+            q = outline(T)
+            return np.full(8, 1e3) if q is None else (q - obs).ravel()
+        x0 = np.r_[cv2.Rodrigues(np.ascontiguousarray(T0[:3, :3]))[0].ravel(), T0[:3, 3]]
+        sc = np.r_[[0.05] * 3, [0.05 * T0[2, 3]] * 3]
+        assert np.array_equal(_lm_2point(res, x0, sc, 20), least_squares(res, x0, method="lm", x_scale=sc,
+                                                                         max_nfev=20).x)
+    # reprojection error in floats = the numpy expression
+    for _ in range(200):
+        T = _pose(rng.normal(size=3), [rng.normal(), rng.normal(), rng.uniform(1, 6)])
+        px = CAM.project(T, corners) + rng.normal(size=(4, 2)) * 10.0 ** rng.integers(-3, 2)
+        proj = CAM.project(T, corners)
+        assert reprojection_rms(T, corners, px, CAM) == float(np.sqrt(np.mean(np.sum((proj - px) ** 2, axis=1))))
+    # the inside fraction of a convex polygon without shapely: to rounding; None when not convex
+    box_ = Polygon([(-0.5, -0.5), (639.5, -0.5), (639.5, 479.5), (-0.5, 479.5)])
+    for _ in range(500):
+        c, r, sx = rng.uniform(-300, 900, 2), rng.uniform(5, 500), rng.uniform(0.05, 1)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 4))
+        pts = np.c_[c[0] + r * np.cos(ang), c[1] + sx * r * np.sin(ang)]
+        f = _convex_inside_fraction(pts.tolist(), -0.5, -0.5, 639.5, 479.5)
+        P = Polygon(pts).buffer(0)
+        assert f is not None and abs(f - P.intersection(box_).area / P.area) < 1e-9
+    star = [[0.0, 0.0], [10.0, 5.0], [0.0, 10.0], [10.0, 10.0], [5.0, -5.0]]
+    assert _convex_inside_fraction(star, -0.5, -0.5, 639.5, 479.5) is None
+    T = _pose([np.pi, 0, 0], [0.9, 0.0, 2.0])        # model_4 crossing the right image edge
+    X = corners @ T[:3, :3].T + T[:3, 3]
+    P = Polygon(X[:, :2] / X[:, 2:3] @ CAM.K[:2, :2].T + CAM.K[:2, 2])
+    frac = inside_fraction(T, corners, CAM)
+    assert 0.1 < frac < 0.9 and abs(frac - P.intersection(box_).area / P.area) < 1e-9
+    # the frame pose read by column position: extra and reordered columns
+    fp = pd.DataFrame([[5.0, 0.1, 0.2, 1.5, 0.0, 0.0, np.sin(0.2), np.cos(0.2)]],
+                      columns=["t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"])
+    R = camera_rotation_in_world(fp)
+    assert np.array_equal(R, camera_rotation_in_world(fp[["qw", "qz", "tx", "qy", "t", "ty", "qx", "tz"]]))
+    assert np.allclose(R, Rotation.from_quat([0, 0, np.sin(0.2), np.cos(0.2)]).as_matrix(), atol=1e-12)
+    # thin saturated components: labels + the rows' end pixels = stats + every pixel (the code before)
+    mask = np.zeros((120, 200), np.uint8)
+    for k in range(12):
+        box_pts = cv2.boxPoints(((rng.uniform(10, 190), rng.uniform(10, 110)), (rng.uniform(5, 80),
+                                 rng.uniform(1, 9)), rng.uniform(0, 180)))
+        cv2.fillPoly(mask, [np.round(box_pts).astype(np.int32)], 1)
+    mask |= (rng.random(mask.shape) < 0.01).astype(np.uint8)
+    ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+    opened = cv2.dilate(cv2.erode(mask, ker), ker)
+    peak = (rng.random(mask.shape) < 0.3).astype(np.uint8) * 255
+    ref = np.zeros_like(mask)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    lost = np.bincount(labels[(mask > 0) & (opened == 0)], minlength=n)
+    sat = np.bincount(labels[(peak > 0) & (mask > 0)], minlength=n) > 0
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        if area < 20 or not lost[i] or not sat[i] or max(w, h) < 4:
+            continue
+        ys, xs = np.nonzero(labels[y:y + h, x:x + w] == i)
+        (_, _), (a, b), _ = cv2.minAreaRect(np.column_stack([xs, ys]).astype(np.float32))
+        if min(a, b) + 1.0 <= 6.0 and max(a, b) + 1.0 >= 4.0 * (min(a, b) + 1.0):
+            ref[y:y + h, x:x + w] |= (labels[y:y + h, x:x + w] == i).astype(np.uint8)
+    got = thin_saturated_components(mask, opened, peak, 6.0, 4.0, 20.0)
+    assert ref.any() and np.array_equal(got, ref)
+
+
+def test_issue10_blobs_in_the_mask_box_equal_those_of_the_whole_frame():
+    # find_blobs works in the padded box of the mask's pixels; the blobs must not depend on where
+    # that box lies in the frame (contours offset back to frame px, the same groups and order)
+    rng = np.random.default_rng(4)
+    img = render([[[100, 60], [180, 62], [179, 75], [99, 73]], [[230, 200], [300, 240], [296, 247], [226, 207]],
+                  [[400, 300], [420, 300], [420, 318], [400, 318]]], seed=4)
+    mask, peak, _, _, _ = __import__("lampflow.stages.candidates", fromlist=["bright_mask"]).bright_mask(img)
+    a = find_blobs(mask, 3, 6, peak, 6.0, 4.0, 20.0, {"gap_ratio": 2.0, "align_min": 0.75, "max_depth_ratio": 1.5,
+                                                      "max_gap_depth": 4.0, "min_fill": 0.15})
+    for dx, dy in ((1, 0), (0, 1), (3, 5), (-90, -50)):
+        big = np.zeros((700, 900), np.uint8)
+        pbig = np.zeros((700, 900), np.uint8)
+        ox, oy = 150 + dx, 100 + dy
+        big[oy:oy + 480, ox:ox + 640], pbig[oy:oy + 480, ox:ox + 640] = mask, peak
+        b = find_blobs(big, 3, 6, pbig, 6.0, 4.0, 20.0, {"gap_ratio": 2.0, "align_min": 0.75, "max_depth_ratio": 1.5,
+                                                         "max_gap_depth": 4.0, "min_fill": 0.15})
+        assert len(a) == len(b) >= 3
+        for u, v in zip(a, b):
+            assert np.array_equal(u["points"] + [ox, oy], v["points"]) and u["area"] == v["area"]
+            assert u["bbox"] == tuple(np.add(v["bbox"], [-ox, -oy, -ox, -oy]).tolist())
+            assert u["peak"] == v["peak"] and u["n_contours"] == v["n_contours"]
+    assert find_blobs(np.zeros((48, 64), np.uint8)) == []

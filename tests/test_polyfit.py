@@ -202,3 +202,34 @@ def test_alternatives_hold_the_corner_a_cut_removed():
     assert all(len(a) == 4 for a in alts)
     assert polygon_alternatives(seen, 4, 1.0) == []     # ratio 1: only exact ties
     assert polygon_alternatives(quad, 4, 2.0) == []     # nothing to choose for a whole quadrangle
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_numba_reduce_equals_the_python_loop(seed):
+    # issue 10 (s7d): Algorithm 1's loop in numba makes the moves of the plain-float loop, bit for bit
+    from lampflow.polyfit import _reduce, _reduce_py
+    rng = np.random.default_rng(100 + seed)
+    for trial in range(200):
+        m = int(rng.integers(3, 200))
+        if trial % 3 == 0:
+            pts = rng.normal(size=(m, 2)) * rng.uniform(1, 100, 2)
+        elif trial % 3 == 1:
+            t = rng.uniform(0, 2 * np.pi, m)
+            pts = np.c_[np.cos(t), np.sin(t)] * [60, 2] + rng.normal(scale=0.2, size=(m, 2))
+        else:
+            pts = (np.round(rng.normal(size=(m, 2)) * 15)[:, None, :] + [[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5],
+                                                                        [-0.5, 0.5]]).reshape(-1, 2)
+        C = convex_hull(pts)
+        for k in (3, 4, 5, 8):
+            for v in ("combined", "inner", "outer"):
+                assert np.array_equal(_reduce(C, k, v), _reduce_py(C, k, v))
+
+
+def test_signed_area_equals_the_roll_formula():
+    from lampflow.polyfit import signed_area
+    rng = np.random.default_rng(7)
+    for n in range(1, 12):
+        p = rng.normal(size=(n, 2)) * 50
+        x, y = p[:, 0], p[:, 1]
+        assert signed_area(p) == 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    assert signed_area(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])) == 0.5
