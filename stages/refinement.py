@@ -62,11 +62,34 @@ horizontal part of the lamp's z axis in the world over ``tilt_sigma_deg`` /
 ``polish_tilt_sigma_deg`` (``lampflow.d2co.refine_pose``). It holds the roll of a long lamp
 about its axis, which the image barely constrains. A frame without a pose gets no prior.
 
+Lamps cut by the image border (not in the paper; ``border_cut_px`` ≥ 0, ``identify_in_image``):
+the candidates stage fits such a blob with the horizontal-emitter PnP that lets the emitter run
+on out of view, but off-image template points weigh against the true, longer model here. A point
+projected off the image costs D²CO the truncation distance and scores φ 0.6, so early rejection
+dropped model_1 lamps 49–60 % in view even started at their ground-truth pose (27.7–28.4 px per
+point), and φ preferred model_2 fitted inside the visible part. Three rules, all scoped to
+models that run out of view:
+
+* on a blob whose chosen emitter the border cuts across one end (:func:`border_cut_end`), a
+  model whose emitter goes more than ``border_cut_px`` beyond the border is refined on instead
+  of being early-rejected (:func:`continue_cut_models`);
+* identification uses φ over the in-image points (:func:`identify_in_image`), while the
+  detection's ``score`` stays φ;
+* a model FDCM had no hypothesis for starts with the chosen model's in-image end kept
+  (:func:`missing_model_start`) when the border cuts the chosen emitter across one end and ≥
+  ``border_min_inside_frac`` of the new emitter is then in view.
+
+Measured (/tmp/s7b/h/run.py: candidates → tensors → selection → refinement on every frame,
+the same code with the rules off and on; accepted sightings ≤ 10 m, ≥ 10°): lab s303
+330/340 → 334/341, lab s404 237/243 → 240/244, demo 278/278 unchanged. The poses of
+sightings right in both runs are bit-identical. Left out, measured: taking off-image points
+out of D²CO itself (lab 346/351, but pose median 3.11 → 3.42 cm on the common sightings).
+
 Emitter term (``emitter_iou_power`` > 0, :func:`emitter_overlap`): each refined model's
 identification score is multiplied by the IoU of its projected emitter with the blob's
 saturated region, to that power: a shorter model fitted on part of a longer lamp's
-outline leaves part of the lit emitter uncovered. With ``emitter_region: visible`` (an
-option; the default is ``polygon``, see the end of this paragraph) that IoU is multiplied by ρ = min(a, o) / max(a, o), where a is the share of the
+outline leaves part of the lit emitter uncovered. With ``emitter_region: visible`` (the
+default; ``polygon`` is the old term, see the end of this paragraph) that IoU is multiplied by ρ = min(a, o) / max(a, o), where a is the share of the
 model's projected opening through which its own mesh lets the camera see its lit surface
 (:class:`LitRegion`, :func:`visible_lit_mask`: the emitter polygon at the emissive depth
 minus the model's faces in front of it, rasterised at 4×) and o the saturated share of
@@ -84,11 +107,12 @@ the in-frame part of the projected polygon (a lamp cut by the frame border). Mea
 the same cached candidates (/tmp/s6b/rerun.py; tensors + selection at HEAD params), ids
 ≤ 10 m, ≥ 10°, polygon → visible + in_image: lab s303 264 → 267/271, lab s404 (not used by
 the tests) 232/242 → 239/241, demo 270/270 both; poses unchanged; refinement 1.12–1.20×.
-It is off by default because on the one survey that sees model_4 lamps lit, 500 frames (stride
-40) of the 20,000-frame demo route, it lost them: ids 252/324 → 225/309, model_4 30/97 → 3/82
-(``lampflow run`` with each setting), there where the ground truth has ≥ 90 % of their lit
-surface visible — its predicted model_4 lit share is too low for some views (not yet
-understood; the blades' cut-off differs along and across the lamp).
+The 20,000-frame demo route (/tmp/long/demo20k) seemed to contradict it (ids 252/324 → 225/309,
+model_4 30/97 → 3/82 on 500 stride-40 frames), but its frames predate the synth's recessed
+reflector: model_4 is lit flush over its louvres there (ground truth 0.99 visible at 11°, where
+the mesh shows none of it), a lamp the catalogue does not hold. Those frames re-rendered with
+the current synth (/tmp/s7a/r40): predicted share = ground truth within 0.02 (median, lit model_4
+in frame), ids 222/228 with either term; lab s303/s404/s505 +3 each, demo the same (s7a).
 
 The blob's model maximises ``identify_by`` (default ``phi_f`` = φ·F, times the emitter
 term); the detection is
@@ -165,6 +189,7 @@ from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, Seg
 from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_tq, pose_to_row
 
+from .candidates import inside_fraction
 from .tensors import has_roi_array, roi_array
 
 DETECTION_COLUMNS = (["det_id", "blob_id", "model_id", *POSE_COLUMNS, "score", "iterations",
@@ -800,6 +825,30 @@ def _densify(poly: np.ndarray, n: int = 8) -> np.ndarray:
     return np.concatenate([P[i] + s * (P[(i + 1) % len(P)] - P[i]) for i in range(len(P))])
 
 
+class _BoxTree:
+    """The box queries trimesh's ray broad phase (``ray_triangle_candidates``) asks of an rtree
+    of the triangles' bounds, one call per ray, answered from one numpy test of all the rays'
+    boxes (``ray_boxes``, trimesh's own ``ray_bounds``) against all triangles: the rtree's per-ray
+    ctypes calls were 0.81 s of the 1.0 s it took to build the four catalogue models'
+    :class:`LitRegion` (once per process). Inclusive box overlap, like the rtree's; these are
+    only candidates, trimesh tests each exactly. Any other box is tested when asked."""
+
+    def __init__(self, triangles: np.ndarray, ray_boxes: np.ndarray):
+        self.lo, self.hi = triangles.min(1), triangles.max(1)
+        self.bounds = np.r_[self.lo.min(0), self.hi.max(0)]  # rtree's interleaved (min xyz, max xyz)
+        B = np.asarray(ray_boxes, float)
+        C = np.ones((len(B), len(self.lo)), bool)
+        for a in range(3):  # axis by axis: 2-D comparisons (an .all over a length-3 axis was 3× slower)
+            C &= (self.lo[:, a] <= B[:, 3 + a, None]) & (self.hi[:, a] >= B[:, a, None])
+        r, c = np.nonzero(C)
+        self.known = dict(zip([b.tobytes() for b in B], np.split(c, np.cumsum(np.bincount(r, minlength=len(B)))[:-1])))
+
+    def intersection(self, b):
+        b = np.asarray(b, float)
+        hit = self.known.get(b.tobytes())
+        return hit if hit is not None else np.flatnonzero((self.lo <= b[3:]).all(1) & (self.hi >= b[:3]).all(1))
+
+
 class LitRegion:
     """What of a model's lit surface a camera can see, from the catalogue mesh (frame O).
 
@@ -824,9 +873,16 @@ class LitRegion:
         X, Y = X.ravel(), Y.ravel()
         k = contains_xy(poly, X, Y)
         zs = model.mesh.bounds[1, 2] + 1.0
-        hit = model.mesh.ray.intersects_location(np.c_[X[k], Y[k], np.full(int(k.sum()), zs)],
-                                                 np.tile([0.0, 0.0, -1.0], (int(k.sum()), 1)),
-                                                 multiple_hits=False)[0]
+        # trimesh's ray caster (mesh.ray.intersects_location's own call), its broad phase given
+        # _BoxTree instead of the mesh's rtree
+        from trimesh.ray.ray_triangle import ray_bounds, ray_triangle_id
+        tris = np.asarray(model.mesh.triangles, float)
+        o = np.c_[X[k], Y[k], np.full(int(k.sum()), zs)]
+        d = np.tile([0.0, 0.0, -1.0], (int(k.sum()), 1))
+        lo = tris.reshape(-1, 3).min(0)
+        tree = _BoxTree(tris, ray_bounds(o, d, np.r_[lo, tris.reshape(-1, 3).max(0)]))
+        hit = ray_triangle_id(tris, o, d, triangles_normal=model.mesh.face_normals, tree=tree,
+                              multiple_hits=False)[2]
         self.z_e = float(np.median(hit[:, 2])) if len(hit) else 0.0
         self.poly_O = _densify(np.c_[corners[:, :2], np.full(len(corners), self.z_e)])
         self.open_O = _densify(np.c_[corners[:, :2], np.zeros(len(corners))])
@@ -846,10 +902,21 @@ class LitRegion:
                 n = max(1, int(np.ceil(np.linalg.norm(b - a) / 0.1)))
                 ring.append(a + (np.arange(n)[:, None] / n) * (b - a))
             ring = np.concatenate(ring)
-            self.outline.append(slice(sum(len(p) for p in pts), sum(len(p) for p in pts) + len(ring)))
+            n0 = self.outline[-1].stop if self.outline else 0  # points so far
+            self.outline.append(slice(n0, n0 + len(ring)))
             pts.append(ring)
         self.points_O = np.concatenate(pts) if pts else np.zeros((0, 3))
         self.starts = np.array([o.start for o in self.outline], np.int64)
+        # lit polygon and opening in one array, one projectPoints per pose, and the occluder
+        # points of camera-facing faces only in a second (three calls of all points were a fifth
+        # of visible_lit_mask's time; cv2.projectPoints is per point, so the pixels are the same)
+        self.all_O = np.concatenate([self.poly_O, self.open_O])
+        self.n_poly, self.n_open = len(self.poly_O), len(self.open_O)
+        self.n_pts = np.diff(np.r_[self.starts, len(self.points_O)]).astype(np.int64)  # points per face
+        self.face_of_point = np.repeat(np.arange(len(self.starts)), self.n_pts)
+        # the opening is emitter_overlap's densified emitter polygon (corners at z = 0): its
+        # projection there is reused
+        self.open_is_emitter = bool(np.array_equal(self.open_O, _densify(corners)))
 
 
 _LIT: dict = {}
@@ -878,10 +945,24 @@ def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: t
 
     Rasterised at ``supersample``× (2 mm blades are 0.3 px at 4 m). None when the polygon
     is behind the camera or outside the image; fraction 0 when its lit side faces away."""
+    r = _lit_mask(camera, T_C_O, lit, shape, supersample, min_depth_m)
+    return None if r is None else r[:3]
+
+
+def _lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: tuple, supersample: int,
+              min_depth_m: float):
+    """:func:`visible_lit_mask`'s ``(opening, fraction, (x0, y0), uv_opening)`` (None as it):
+    also the projected opening polygon (``lit.open_O``, = :func:`emitter_overlap`'s densified
+    emitter polygon), so that the caller need not project it again."""
     R, t = T_C_O[:3, :3], T_C_O[:3, 3]
+    n0, n1 = lit.n_poly, lit.n_poly + lit.n_open
     if np.any(lit.poly_O @ R[2] + t[2] <= min_depth_m) or np.any(lit.open_O @ R[2] + t[2] <= min_depth_m):
         return None
-    uv0, uvo = camera.project(T_C_O, lit.poly_O), camera.project(T_C_O, lit.open_O)
+    # camera.project's two calls, the rotation vector kept for the occluders' projection below
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(R))
+    tvec = t.astype(np.float64)
+    uv_all = cv2.projectPoints(lit.all_O.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)[0].reshape(-1, 2)
+    uv0, uvo = uv_all[:n0], uv_all[n0:n1]
     H, W = shape[:2]
     x0, y0 = np.clip(np.floor(np.minimum(uv0.min(0), uvo.min(0))).astype(int), 0, [W, H])
     x1, y1 = np.clip(np.ceil(np.maximum(uv0.max(0), uvo.max(0))).astype(int) + 1, 0, [W, H])
@@ -893,32 +974,39 @@ def visible_lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: t
     def fine(uv):  # pixel coordinates → the fine grid (pixel centres at integers), 4 fractional bits
         return np.round(((uv - [x0, y0] + 0.5) * S - 0.5) * 16).astype(np.int32)
 
-    def coarse(fine_mask):  # pixels at least half covered: INTER_AREA sums S×S blocks of S²-valued cells
-        return cv2.resize(fine_mask, (w, h), interpolation=cv2.INTER_AREA) >= (S * S + 1) // 2
-
     op = np.zeros((h * S, w * S), np.uint8)
-    cv2.fillPoly(op, [fine(uvo)], 1, cv2.LINE_8, 4)
-    op *= S * S
-    opening = coarse(op)
+    cv2.fillPoly(op, [fine(uvo)], S * S, cv2.LINE_8, 4)
+    # pixels at least half covered: INTER_AREA sums S×S blocks of S²-valued cells
+    opening = cv2.resize(op, (w, h), interpolation=cv2.INTER_AREA) >= (S * S + 1) // 2
     c_O = -R.T @ t
     if c_O[2] <= lit.z_e:  # the lit side faces away from the camera
-        return opening, 0.0, (x0, y0)
-    mk = np.zeros((h * S, w * S), np.uint8)
-    poly = fine(uv0)
-    cv2.fillPoly(mk, [poly], S * S, cv2.LINE_8, 4)
+        return opening, 0.0, (x0, y0), uvo
+    n_open = float(np.count_nonzero(op))
+    if np.array_equal(uv0, uvo):
+        # a flush lit surface (models 1–3: z_e = 0) projects to the opening itself: its fill
+        # is op's, so op (no longer needed) becomes the lit mask instead of a second fill
+        mk, poly = op, fine(uvo)
+    else:
+        mk = np.zeros((h * S, w * S), np.uint8)
+        poly = fine(uv0)
+        cv2.fillPoly(mk, [poly], S * S, cv2.LINE_8, 4)
     lo, hi = poly.min(0), poly.max(0)
     front = np.einsum("ij,ij->i", lit.normal_O, c_O - lit.centre_O) > 0
     if front.any():
         Xc = lit.points_O @ R.T + t
         if np.all(Xc[:, 2] > min_depth_m):
-            uv = fine(camera.project(T_C_O, lit.points_O))
-            fmax = np.maximum.reduceat(uv, lit.starts, axis=0)
-            fmin = np.minimum.reduceat(uv, lit.starts, axis=0)
-            hit = front & (fmax >= lo).all(1) & (fmin <= hi).all(1)
-            for i in np.flatnonzero(hit):  # one fill per face: cv2.fillPoly's even-odd rule would cancel overlaps
-                cv2.fillPoly(mk, [uv[lit.outline[i]]], 0, cv2.LINE_8, 4)
-    fraction = float(np.count_nonzero(mk)) / max(float(np.count_nonzero(op)), 1.0)
-    return opening, fraction, (x0, y0)
+            P = lit.points_O[front[lit.face_of_point]]  # the camera-facing faces' points, face by face
+            uv = fine(cv2.projectPoints(P.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)[0].reshape(-1, 2))
+            n = lit.n_pts[front]
+            starts = np.r_[0, np.cumsum(n)[:-1]]
+            fmax = np.maximum.reduceat(uv, starts, axis=0)
+            fmin = np.minimum.reduceat(uv, starts, axis=0)
+            hit = (fmax >= lo).all(1) & (fmin <= hi).all(1)
+            for s, e in zip(starts[hit].tolist(), (starts + n)[hit].tolist()):
+                # one fill per face: cv2.fillPoly's even-odd rule would cancel overlaps
+                cv2.fillPoly(mk, [uv[s:e]], 0, cv2.LINE_8, 4)
+    fraction = float(np.count_nonzero(mk)) / max(n_open, 1.0)
+    return opening, fraction, (x0, y0), uvo
 
 
 def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T_ref: np.ndarray,
@@ -970,27 +1058,37 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
         return {}
     n, lab = cv2.connectedComponents(sub, connectivity=8)
 
-    def mask(uv):
-        mk = np.zeros(sub.shape, np.uint8)
-        cv2.fillPoly(mk, [np.round((uv - [x0, y0]) * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
-        return mk.astype(bool)
+    def mask(uv):  # (inside, rows, cols): the polygon filled over its own bounding box in sub only
+        # (sub is 3× the lamp each way); an integer-pixel shift of the 4-bit fixed-point vertices
+        # (multiples of 16) leaves cv2.fillPoly's pixels unchanged, so the counts are the full fill's
+        p = np.round((uv - [x0, y0]) * 16).astype(np.int32)
+        a = np.maximum((p.min(0) >> 4) - 1, 0)
+        b = np.minimum((p.max(0) >> 4) + 2, [sub.shape[1], sub.shape[0]])
+        if np.any(b <= a):
+            return np.zeros((0, 0), bool), slice(0, 0), slice(0, 0)
+        mk = np.zeros((b[1] - a[1], b[0] - a[0]), np.uint8)
+        cv2.fillPoly(mk, [p - (a << 4).astype(np.int32)], 1, cv2.LINE_8, 4)
+        return mk.astype(bool), slice(a[1], b[1]), slice(a[0], b[0])
 
-    touch = np.unique(lab[mask(ref) & (sub > 0)])
+    mr, rr, cc = mask(ref)
+    touch = np.unique(lab[rr, cc][mr & (sub[rr, cc] > 0)])
     touch = touch[touch > 0]
     if not len(touch):
         return {}
     blob = np.isin(lab, touch)
     a_blob = float(blob.sum())
-    out, raw = {}, {}
-    frame_box = shapely_box(-0.5, -0.5, W - 0.5, H - 0.5)
+    out, raw, fill = {}, {}, {}
     for m, T in poses.items():
-        rho = 1.0
+        rho, uv = 1.0, None
         if visible:  # the part of the model's lit surface its own frame and louvres let through
-            r = visible_lit_mask(camera, T, lit_region(catalogue, m), frame.shape, min_depth_m=min_depth_m)
+            lit = lit_region(catalogue, m)
+            r = _lit_mask(camera, T, lit, frame.shape, 4, min_depth_m)
             if r is None:
                 out[m] = raw[m] = 0.0
                 continue
-            po, frac, (u0, v0) = r
+            po, frac, (u0, v0), uvo = r
+            if lit.open_is_emitter:  # the same points, the same pose: proj(m, T) would give uvo
+                uv = uvo
             a0, b0 = max(u0, x0), max(v0, y0)
             a1, b1 = min(u0 + po.shape[1], x1), min(v0 + po.shape[0], y1)
             ov = (slice(b0 - v0, b1 - v0), slice(a0 - u0, a1 - u0)), (slice(b0 - y0, b1 - y0), slice(a0 - x0, a1 - x0))
@@ -999,17 +1097,25 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
             # as the wrong twin
             obs = float((po[ov[0]] & blob[ov[1]]).sum()) / max(float(po.sum()), 1.0) if a1 > a0 and b1 > b0 else 0.0
             rho = min(1.0, (min(frac, obs) + share_tol) / max(frac, obs)) if max(frac, obs) > 0 else 1.0
-        uv = proj(m, T)
+        if uv is None:
+            uv = proj(m, T)
         if uv is None:
             out[m] = raw[m] = 0.0
             continue
-        inter = float((mask(uv) & blob).sum())
-        if in_image:  # the part of the emitter beyond the frame border cannot be lit in it
-            area = float(Polygon(uv).buffer(0).intersection(frame_box).area)
-        else:
-            area = abs(cv2.contourArea(uv.astype(np.float32)))
-        raw[m] = inter / max(area + a_blob - inter, 1.0)
+        mu, rr, cc = mask(uv)
+        fill[m] = (rho, uv, float((mu & blob[rr, cc]).sum()))
+    if in_image and fill:  # the part of the emitter beyond the frame border cannot be lit in it
+        # shapely's vectorised buffer/intersection/area: the same GEOS operations, one call for all models
+        import shapely
+        areas = shapely.area(shapely.intersection(
+            shapely.buffer([Polygon(v[1]) for v in fill.values()], 0),
+            shapely_box(-0.5, -0.5, W - 0.5, H - 0.5)))
+    else:
+        areas = [abs(cv2.contourArea(v[1].astype(np.float32))) for v in fill.values()]
+    for (m, (rho, uv, inter)), area in zip(fill.items(), areas):
+        raw[m] = inter / max(float(area) + a_blob - inter, 1.0)
         out[m] = rho * raw[m]
+    out, raw = {m: out[m] for m in poses}, {m: raw[m] for m in poses}  # poses' order, as before
     # the "one emitter" test is on the polygon IoU: a louvred lamp's cells must not switch it off
     return out if raw and max(raw.values()) >= min_best_iou else {}
 
@@ -1035,9 +1141,139 @@ def apply_emitter_term(results: dict, frame: np.ndarray, camera: Camera, catalog
 
 
 EMITTER_IOU_POWER = 2.0  # shipped default of emitter_iou_power (pipeline.yaml)
-EMITTER_REGION = "polygon"  # shipped default of emitter_region (pipeline.yaml): polygon | visible
+EMITTER_REGION = "visible"  # shipped default of emitter_region (pipeline.yaml): polygon | visible
 EMITTER_SHARE_TOL = 0.1  # shipped default of emitter_share_tol (pipeline.yaml)
 EMITTER_IN_IMAGE = True  # shipped default of emitter_in_image (pipeline.yaml)
+
+
+# --------------------------------------------------------------------------- lamps cut by the image border
+def emitter_off_image_px(T_C_O: np.ndarray, corners_O: np.ndarray, camera: Camera) -> np.ndarray:
+    """(k,) how far (px; ≤ 0: inside) each emitter corner projected with ``T_C_O`` lies beyond
+    the image border (pixel-square outline, edges at −0.5 and W−0.5 / H−0.5). Pinhole: the
+    distortion model is not defined far outside the image. +inf for a corner behind the camera."""
+    X = np.asarray(corners_O, float) @ T_C_O[:3, :3].T + T_C_O[:3, 3]
+    out = np.full(len(X), np.inf)
+    front = X[:, 2] > 1e-6
+    uv = X[front, :2] / X[front, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+    out[front] = np.max(np.stack([-0.5 - uv[:, 0], uv[:, 0] - (camera.width - 0.5),
+                                  -0.5 - uv[:, 1], uv[:, 1] - (camera.height - 0.5)]), axis=0)
+    return out
+
+
+def border_cut_end(T_C_O: np.ndarray, corners_O: np.ndarray, camera: Camera, border_px: float) -> int:
+    """The end of the emitter's long axis (x_O) that the image border cuts across: +1 or −1 when
+    every corner of that end (x_O = ±a), and no corner of the other, comes within ``border_px``
+    of the border or goes beyond it; 0 otherwise (whole in view, a corner only — demo frames
+    30–32, a model_1 lamp 93 % in view —, both ends, or ``border_px`` < 0)."""
+    if border_px < 0:
+        return 0
+    c = np.asarray(corners_O, float)
+    near = emitter_off_image_px(T_C_O, c, camera) > -float(border_px)
+    near_any = [bool(np.any(near[np.sign(c[:, 0]) == sg])) for sg in (1.0, -1.0)]
+    near_all = [bool(np.all(near[np.sign(c[:, 0]) == sg])) for sg in (1.0, -1.0)]
+    return 1 if near_all[0] and not near_any[1] else -1 if near_all[1] and not near_any[0] else 0
+
+
+def missing_model_start(T0: np.ndarray, chosen_model: str, model_id: str, catalogue, camera: Camera,
+                        border_px: float = -1.0, min_inside: float = 0.3) -> np.ndarray:
+    """Start pose of a catalogue model FDCM had no hypothesis for, from the chosen model's
+    coarse pose ``T0``.
+
+    Whole in view: the translation scaled by √(emitter area ratio), as before — the same
+    image polygon is a bigger emitter farther away.
+
+    Cut by the image border at one end of the chosen model's long axis (x_O; within
+    ``border_px`` of the border, :func:`border_cut_end`; −1 = never): the blob is the part of a
+    lamp the image shows, so the area ratio is wrong (lab s303 frame 86, a model_1 lamp 51 %
+    in view: model_2 chosen, model_1 started at 1.46× its depth, 1.2 m off). The end inside the
+    image stays where it is instead: the depth is scaled by the emitter *width* ratio (the
+    width, across x_O, is what the image shows whole) and the centre moved along x_O so that
+    the new model's interior end lies on the chosen one's; the new model then runs on beyond
+    the border. Only if at least ``min_inside`` of the new emitter's area then lies in the image
+    (pinhole, as the candidates stage's ``border_min_inside_frac``): else the visible part is too
+    short to tell that model from a shorter one, and the old rule stands (demo frames 26–27, a
+    model_2 lamp 74 % in view: model_1 started 5 % inside won by φ 0.654 against 0.647). That
+    share, measured through a pose fitted to the cut part, is rough: 0.48 for lab s303 frame
+    86's lamp (51 % in view), 0.39 for the test's (49 %; tests/test_refinement.py), since a
+    chosen model shorter than the visible part is fitted nearer than the lamp.
+    """
+    T = T0.copy()
+    e0 = np.asarray(catalogue.models[chosen_model].emitter_corners, float)
+    cut = border_cut_end(T0, e0, camera, border_px)
+    a0, b0 = np.abs(e0[:, 0]).max(), np.abs(e0[:, 1]).max()
+    if cut and a0 > 0 and b0 > 0:
+        e1 = np.asarray(catalogue.models[model_id].emitter_corners, float)
+        a1, b1 = np.abs(e1[:, 0]).max(), np.abs(e1[:, 1]).max()
+        s = b1 / b0
+        # the interior end x_O = −cut·a0 of the chosen model, seen at s× the depth, is the new one's −cut·a1
+        T[:3, 3] = s * T0[:3, 3] + cut * (a1 - s * a0) * T0[:3, 0]
+        if inside_fraction(T, e1, camera) >= min_inside:
+            return T
+        T = T0.copy()
+    a_0 = emitter_area(catalogue, chosen_model)
+    T[:3, 3] *= np.sqrt(emitter_area(catalogue, model_id) / a_0) if a_0 > 0 else 1.0
+    return T
+
+
+def continue_cut_models(tensor, camera: Camera, kept: dict, rejected: dict, views: dict, opt: dict,
+                        catalogue, border_px: float, T_chosen: np.ndarray, chosen_model: str) -> None:
+    """On a blob the image border cuts across one end of the chosen emitter (:func:`border_cut_end`
+    at its coarse pose ``T_chosen``), take back from early rejection
+    (:func:`refine_with_early_rejection`) the models whose emitter runs on beyond the image border
+    at their early pose (a corner more than ``border_px`` out), and refine them on with the rest of
+    the budget as the kept ones are. In place. Not on other blobs: there a model running out of
+    view is a wrong one gone astray, and refining it on only widens the blob's lamp region for the
+    coverage of the others (lab s404 frame 57, a model_1 lamp 98 % in view lost to model_4).
+
+    Why: the rejection compares the cost per template point, and a point projected off the
+    image costs the truncation distance (``DistanceTensor.outside_cost``, 30 px), so the true
+    model of a lamp the image cuts was rejected on the points the image cannot show: lab s303
+    frames 87 and 92, model_1 60 % / 59 % in view, 27.7–28.4 px per point even started at the
+    ground-truth pose, and model_2 fitted inside the visible part won."""
+    if catalogue is None or not border_cut_end(T_chosen, catalogue.models[chosen_model].emitter_corners,
+                                               camera, border_px):
+        return
+    for m in [m for m, r in rejected.items()
+              if np.any(emitter_off_image_px(
+                  r.T_C_O, catalogue.models[m].emitter_corners, camera) > border_px)]:
+        r0 = rejected.pop(m)
+        if r0.converged or r0.iterations >= opt["max_iterations"]:
+            kept[m] = r0
+            continue
+        r1 = refine_pose(tensor, camera, r0.T_C_O, views[m],
+                         **dict(opt, max_iterations=opt["max_iterations"] - r0.iterations))
+        r1.iterations += r0.iterations
+        r1.evaluations += r0.evaluations
+        kept[m] = r1
+
+
+def identify_in_image(results: dict, camera: Camera, params: dict) -> None:
+    """Identification score with φ over each model's in-image points, for the models some of
+    whose points project off the image. In place, after :func:`score_results`, before the
+    emitter term.
+
+    φ gives an off-image point ``offimage_score`` (0.6, D²CO's "unknown"), so of the models of
+    a lamp the image border cuts, the true, longer one — running on out of view — averages its
+    in-image points with 0.6 for half its points, while a shorter model fitted inside the
+    visible part does not (lab s303 frame 81, model_1 55 % in view, from the ground-truth pose:
+    φ 0.749 against model_2's 0.867; over the in-image points 0.874 against 0.888). Edge
+    coverage already counts in-image points only. φ_in = (n·φ − n_out·offimage_score) / n_in
+    is exact for φ's rule (the in-image test of ``lampflow.d2co.score_points``) and equals φ when
+    every point is in the image; a model with fewer than ``identify_in_image_min`` of its points
+    in the image keeps φ. The detection's ``score`` (acceptance) stays the paper's φ."""
+    W, H = camera.width, camera.height
+    off = float(params["offimage_score"])
+    lo = float(params.get("identify_in_image_min", 0.4))
+    how = str(params.get("identify_by", "phi_f"))
+    for v in results.values():
+        uv = v["uv"]
+        n = len(uv)
+        if n == 0:
+            continue
+        n_in = int(np.count_nonzero((uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)))
+        if n_in == n or n_in < lo * n:
+            continue
+        v["id"] = identification_score((v["phi"] * n - off * (n - n_in)) / n_in, v["cov"], how)
 
 
 def _poses_tq(Ts: list) -> np.ndarray:
@@ -1133,15 +1369,14 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
         if params.get("refine_missing_models", True) and catalogue is not None:
             # models FDCM could not evaluate (candidates kept no hypothesis for them): start
             # from the chosen model's coarse pose, depth scaled by the emitter size ratio
-            # (the same image polygon is a bigger emitter farther away).
-            T0 = T_chosen
-            a0 = emitter_area(catalogue, chosen_model)
+            # (the same image polygon is a bigger emitter farther away), or with the end in
+            # view kept on a blob the image border cuts (missing_model_start)
             have = {m for m, _ in starts} | {g[0] for g in group}
             for m in catalogue_ids(catalogue):
                 if m not in have and m in in_db:
-                    T = T0.copy()
-                    T[:3, 3] *= np.sqrt(emitter_area(catalogue, m) / a0) if a0 > 0 else 1.0
-                    starts.append((m, T))
+                    starts.append((m, missing_model_start(T_chosen, chosen_model, m, catalogue, camera,
+                                                          float(params.get("border_cut_px", -1.0)),
+                                                          float(params.get("border_min_inside_frac", 0.3)))))
         for m, _ in starts:
             if m not in views:
                 views[m] = template_views(
@@ -1159,6 +1394,9 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
             fits, rejected = refine_with_early_rejection(
                 tensor, camera, starts, views, opt, float(params["early_reject_ratio"]),
                 int(params.get("early_reject_rounds", 1)))
+            if rejected and float(params.get("border_cut_px", -1.0)) >= 0:
+                continue_cut_models(tensor, camera, fits, rejected, views, opt, catalogue,
+                                    float(params["border_cut_px"]), T_chosen, chosen_model)
         else:
             fits = {m: refine_pose(tensor, camera, T_start, views[m], **first) for m, T_start in starts}
         results = {m: self_eval(m, r, views, camera, gradient, score_opt) for m, r in fits.items()}
@@ -1185,6 +1423,8 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 if pol["phi"] >= v["phi"] - loss_max:
                     results[m] = pol
         score_results(results, edges, params)
+        if params.get("identify_in_image", False):
+            identify_in_image(results, camera, params)
         apply_emitter_term(results, frame, camera, catalogue, T_chosen, chosen_model, params)
         if first is not opt:
             for m in sorted(results, key=lambda m: -results[m]["id"])[:keep]:
@@ -1194,6 +1434,8 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                 r1.iterations += r0.iterations
                 results[m] = self_eval(m, r1, views, camera, gradient, score_opt)
             score_results(results, edges, params)
+            if params.get("identify_in_image", False):
+                identify_in_image(results, camera, params)
             apply_emitter_term(results, frame, camera, catalogue, T_chosen, chosen_model, params)
         # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
         best = max(results, key=lambda m: results[m]["id"])

@@ -90,7 +90,7 @@ def catalogue():
     return cat[0] if isinstance(cat, tuple) else cat
 
 
-def templates_near(catalogue, T_list):
+def templates_near(catalogue, T_list, models=MODELS):
     """A template DB (templates-stage layout) with views around the given poses' lines of sight."""
     p = dict(DEFAULT_PARAMS)
     radius = max(float(np.linalg.norm(m.mesh.vertices, axis=1).max()) for m in catalogue)
@@ -106,7 +106,7 @@ def templates_near(catalogue, T_list):
             dirs.append(Rotation.from_rotvec(ax * np.radians(6)).apply(d))
     dirs = np.asarray(dirs)
     db = ArrayTree()
-    for m in MODELS:
+    for m in models:
         arrays = model_templates(catalogue.models[m].mesh, dirs, rcam, p["nominal_distance_m"], p)
         for k, v in arrays.items():
             db[f"models/{m}/{k}"] = v
@@ -534,7 +534,7 @@ def test_twins_rendered_in_the_same_pose_are_told_apart_by_their_lit_region(cata
     T = lamp_pose(*TWIN_POSE)
     img, tensors, rois, sel = twin_inputs(catalogue.models[model_id], T, twin_db, np.random.default_rng(1), 1)
     assert sel.loc[sel["chosen"], "model_id"].iloc[0] != model_id
-    params = {**PARAMS, "emitter_region": "visible"}    # the option under test (shipped default: polygon)
+    params = {**PARAMS, "emitter_region": "visible"}    # the term under test (the shipped default since s7a)
     d = refine_detections(img, CAM, sel, tensors, rois, twin_db, catalogue, params=params)["detections"].iloc[0]
     fit = json.loads(d["fit"])
     other = next(m for m in MODELS if m != model_id)
@@ -545,3 +545,240 @@ def test_twins_rendered_in_the_same_pose_are_told_apart_by_their_lit_region(cata
     lit = (img >= 230).astype(np.uint8)
     n_parts = cv2.connectedComponents(lit, connectivity=8)[0] - 1
     assert (n_parts >= 8) == (model_id == "model_4"), n_parts
+
+
+# (model, yaw, tilt, distance): lamp_pose's yaw 0 views the lamp across its long axis, yaw 90
+# along it; elevation above the emitter plane = 90° − tilt. model_4's cut-off is ≈ 14°
+# across (the 44 mm cavity walls over the 160 mm opening) and ≈ 28° along (the blades at
+# a 77 mm pitch): 20° across still shows a fifth of its reflector, 20° along none of it
+LIT_SHARE_VIEWS = [("model_4", 0.0, 40.0, 3.0), ("model_4", 0.0, 62.0, 3.0), ("model_4", 0.0, 70.0, 3.0),
+                   ("model_4", 90.0, 55.0, 2.5), ("model_4", 90.0, 70.0, 2.5), ("model_4", 45.0, 50.0, 3.0),
+                   ("model_1", 0.0, 70.0, 3.0), ("model_1", 90.0, 75.0, 2.5)]
+
+
+def test_predicted_lit_share_matches_the_rendered_lit_surface(catalogue):
+    """``visible_lit_mask``'s lit share (from the catalogue mesh, at the true pose) is the
+    share of the projected opening through which the synthetic surveys' render
+    (:func:`render_lit_lamp`: the lit surface of lampflow.synth.build, model_4's reflector
+    behind its own blades and walls) shows lit (≥ 230), within 0.06, across and along the
+    lamp, above and below model_4's cut-off. Issue 7's 20,000-frame demo route showed
+    model_4's opening fully lit at 10–45° (its frames were rendered with the emitter flush
+    on the opening, before the synth recessed it): a flush model (share ≈ 0.95 at every
+    view) fails here on each model_4 view but the first."""
+    from lampflow.stages.refinement import lit_region, visible_lit_mask
+    got = {}
+    for model_id, yaw, tilt, dist in LIT_SHARE_VIEWS:
+        T = lamp_pose(yaw, tilt, (0.0, 0.0, dist))
+        img = render_lit_lamp(catalogue.models[model_id], T)
+        opening, share, (x0, y0) = visible_lit_mask(CAM, T, lit_region(catalogue, model_id), img.shape)
+        sub = img[y0:y0 + opening.shape[0], x0:x0 + opening.shape[1]]
+        rendered = float(((sub >= 230) & opening).sum()) / float(opening.sum())
+        got[(model_id, yaw, tilt)] = (round(share, 3), round(rendered, 3))
+        assert abs(share - rendered) <= 0.06, got
+    # the views span model_4's range: none of its reflector below the cut-off along the
+    # lamp, a fifth at 20° across, two thirds at 50°; model_1's diffuser nearly whole
+    assert got[("model_4", 90.0, 70.0)][1] < 0.02 and 0.1 < got[("model_4", 0.0, 70.0)][1] < 0.3, got
+    assert got[("model_4", 0.0, 40.0)][1] > 0.55 and min(got[("model_1", 0.0, 70.0)]) > 0.8, got
+
+
+# ------------------------------------------------------------------ a lamp cut by the image border
+# model_1 running out of the bottom of the image, 49 % of its emitter in view, 3.7 m away at
+# 30° (lab s303 frames 81-92: model_1 lamps 49-60 % in view at 25-29°, called model_2)
+BORDER_T = lamp_pose(80.0, 30.0, (0.3, 1.38, 3.4))
+BORDER_MODELS = ("model_1", "model_2")
+
+
+@pytest.fixture(scope="module")
+def border_db(catalogue):
+    return templates_near(catalogue, [BORDER_T], models=BORDER_MODELS)
+
+
+def border_inputs(catalogue, db, seed):
+    """A rendered model_1 lamp cut by the image border, its frame pose (the lamp hangs level:
+    R_W_O = diag(1, −1, −1), T_W_D = R_W_C with the identity extrinsic) and the selection the
+    candidates stage hands over for such a blob: model_2 chosen, at the horizontal-emitter fit of
+    the cut polygon (``solve_horizontal_emitter_pose`` with the border corners cut, as the stage
+    solves it), model_1 from a perturbed true pose."""
+    from shapely.geometry import Polygon, box
+    from lampflow.polyfit import fit_polygon
+    from lampflow.stages.candidates import border_cut_corners, order_like_emitter, solve_horizontal_emitter_pose
+    T = BORDER_T
+    img, tensors, rois, _ = frame_inputs(catalogue.models["model_1"], T, db, np.random.default_rng(seed), seed)
+    uv = CAM.project(T, catalogue.models["model_1"].emitter_corners)
+    vis = Polygon(uv).intersection(box(-0.5, -0.5, CAM.width - 0.5, CAM.height - 0.5))
+    assert 0.45 < vis.area / Polygon(uv).area < 0.55
+    poly = order_like_emitter(fit_polygon(np.asarray(vis.exterior.coords)[:-1], 4))
+    cut = border_cut_corners(poly, CAM.width, CAM.height, 1.5)
+    assert cut.sum() == 2
+    R_W_C = np.diag([1.0, -1.0, -1.0]) @ T[:3, :3].T
+    T_W_D = np.eye(4)
+    T_W_D[:3, :3] = R_W_C
+    fits = [solve_horizontal_emitter_pose(catalogue.models["model_2"].emitter_corners, np.roll(poly, -s, axis=0),
+                                          CAM, R_W_C, cut=np.roll(cut, -s)) for s in range(4)]
+    # the shift of the lamp's own orientation (the other is the same emitter turned 180°, whose
+    # template views this test does not build)
+    T2 = min([g for g in fits if g is not None and rotation_angle_deg(g[0][:3, :3], T[:3, :3]) < 90],
+             key=lambda g: g[1])[0]
+    T1 = perturb(T, np.random.default_rng(seed + 1))
+    sel = pd.DataFrame([{"blob_id": 0, "model_id": m, "hyp_id": rank, "view_id": 0, "cost": 0.10 + 0.01 * rank,
+                         "du_px": 0.0, "dv_px": 0.0, **pose_to_row(Tm), "rank": rank, "chosen": rank == 0}
+                        for rank, (m, Tm) in enumerate((("model_2", T2), ("model_1", T1)))])
+    return img, tensors, rois, sel, T_W_D
+
+
+@pytest.mark.parametrize("variant", ["model_1_hypothesis", "model_1_missing"])
+def test_lamp_cut_by_the_border_keeps_its_model(catalogue, border_db, variant):
+    """A model_1 lamp half out of the image, with model_2 fitted inside its visible part chosen by
+    FDCM: refinement identifies model_1 within 6 % / 4° of its pose, whether the candidates kept
+    a model_1 hypothesis or not (then it starts from ``missing_model_start``). With the old rules
+    (``border_cut_px`` −1, ``identify_in_image`` off) it is model_2: model_1 is early-rejected on
+    the 30 px cost of its off-image points, or started at 1.46× model_2's depth."""
+    img, tensors, rois, sel, T_W_D = border_inputs(catalogue, border_db, 3)
+    if variant == "model_1_missing":
+        sel = sel[sel["model_id"] == "model_2"]
+    T = BORDER_T
+
+    def run(**over):
+        return refine_detections(img, CAM, sel, tensors, rois, border_db, catalogue, T_W_D,
+                                 params={**PARAMS, **over})["detections"].iloc[0]
+
+    assert PARAMS["border_cut_px"] >= 0 and PARAMS["identify_in_image"]
+    d = run()
+    assert d["model_id"] == "model_1", d["fit"]
+    Td = pose_from_row(d)
+    e_t = np.linalg.norm(Td[:3, 3] - T[:3, 3])
+    e_r = min(rotation_angle_deg(Td[:3, :3], T[:3, :3] @ S) for S in (np.eye(3), np.diag([-1.0, -1.0, 1.0])))
+    assert e_t < 0.06 * np.linalg.norm(T[:3, 3]) and e_r < 4.0, (e_t, e_r)
+    # the old rules include the old emitter term (emitter_region visible, the default since s7a,
+    # alone gives model_1 here)
+    assert run(border_cut_px=-1.0, identify_in_image=False, emitter_region="polygon")["model_id"] == "model_2"
+
+
+def test_missing_model_start_keeps_the_end_in_view(catalogue):
+    """``missing_model_start``: on a blob the border cuts across one end, the new model's interior
+    end projects where the chosen model's does (its corners to < 0.01 px) and the new model runs on
+    out of view; whole in view, cut at a corner only, with the rule off, or with too little of the
+    new emitter in view, the translation is scaled by √(area ratio) as before."""
+    from lampflow.stages.candidates import inside_fraction
+    from lampflow.stages.refinement import border_cut_end, emitter_area, emitter_off_image_px, missing_model_start
+    e1 = np.asarray(catalogue.models["model_1"].emitter_corners, float)
+    e2 = np.asarray(catalogue.models["model_2"].emitter_corners, float)
+    T2 = lamp_pose(80.0, 30.0, (0.3, 1.2, 3.4))         # model_2, its −x end 8–15 px out of the bottom
+    off2 = emitter_off_image_px(T2, e2, CAM)
+    assert np.all(off2[e2[:, 0] < 0] > 5) and np.all(off2[e2[:, 0] > 0] < -100)
+    assert border_cut_end(T2, e2, CAM, 5.0) == -1
+    T1 = missing_model_start(T2, "model_2", "model_1", catalogue, CAM, 5.0)
+    by_y = lambda c: c[np.argsort(c[:, 1])]
+    np.testing.assert_allclose(CAM.project(T1, by_y(e1[e1[:, 0] > 0])), CAM.project(T2, by_y(e2[e2[:, 0] > 0])),
+                               atol=0.01)
+    assert np.all(emitter_off_image_px(T1, e1, CAM)[e1[:, 0] < 0] > 100)        # runs on out of view
+    share = inside_fraction(T1, e1, CAM)
+    assert 0.3 < share < 0.6
+    k = np.sqrt(emitter_area(catalogue, "model_1") / emitter_area(catalogue, "model_2"))
+    T_in = lamp_pose(80.0, 30.0, (0.3, 0.9, 3.4))        # whole in view, 50 px from the border
+    T_corner = lamp_pose(80.0, 30.0, (0.3, 1.15, 3.4))  # one corner out only: turned 15° about its normal
+    T_corner[:3, :3] = T_corner[:3, :3] @ Rotation.from_euler("z", -15.0, degrees=True).as_matrix()
+    off_c = emitter_off_image_px(T_corner, e2, CAM)
+    assert np.sum(off_c > -5) == 1 and border_cut_end(T_corner, e2, CAM, 5.0) == 0
+    for T0, bp, lo in ((T_in, 5.0, 0.3), (T_corner, 5.0, 0.3), (T2, -1.0, 0.3), (T2, 5.0, share + 0.01)):
+        np.testing.assert_allclose(missing_model_start(T0, "model_2", "model_1", catalogue, CAM, bp, lo)[:3, 3],
+                                   k * T0[:3, 3], rtol=1e-12)
+
+
+# ------------------------------------------------------------------ the emitter term's cost (issue 10, s7g)
+def test_lit_region_ray_cast_is_the_mesh_ray_casters():
+    """``LitRegion`` finds the emissive depth with trimesh's ray caster but answers its broad
+    phase with ``_BoxTree`` (one numpy test of all rays' boxes instead of an rtree query per
+    ray, 2.6× faster build). Its candidate sets must be exactly the mesh rtree's, and the depth
+    and the lit polygon exactly those of ``mesh.ray.intersects_location``, for every catalogue
+    model (model_4's reflector 40 mm up, the flush diffusers at 0)."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon as P
+    from trimesh.ray.ray_triangle import ray_bounds
+    from lampflow.stages.refinement import LitRegion, _BoxTree
+    cat = load_catalogue(os.path.join(ROOT, "catalogue", "lamps.yaml"))
+    cat = cat[0] if isinstance(cat, tuple) else cat
+    for model_id, model in cat.models.items():
+        lit = LitRegion(model)
+        c = np.asarray(model.emitter_corners, float)
+        poly = P(c[:, :2]).buffer(-0.002)
+        x0, y0, x1, y1 = poly.bounds
+        X, Y = (a.ravel() for a in np.meshgrid(np.linspace(x0, x1, 41), np.linspace(y0, y1, 41)))
+        k = contains_xy(poly, X, Y)
+        o = np.c_[X[k], Y[k], np.full(int(k.sum()), model.mesh.bounds[1, 2] + 1.0)]
+        d = np.tile([0.0, 0.0, -1.0], (len(o), 1))
+        hit = model.mesh.ray.intersects_location(o, d, multiple_hits=False)[0]
+        assert lit.z_e == float(np.median(hit[:, 2])), model_id
+        assert np.array_equal(lit.poly_O[:, 2], np.full(len(lit.poly_O), lit.z_e)), model_id
+        tree, tris = model.mesh.triangles_tree, np.asarray(model.mesh.triangles, float)
+        boxes = ray_bounds(o, d, tree.bounds)
+        ours = _BoxTree(tris, boxes)
+        for b in boxes[:: 37]:
+            assert sorted(ours.intersection(b).tolist()) == sorted(tree.intersection(b)), model_id
+        # a box it was not built for is answered too (tested when asked)
+        b = boxes[0] + np.r_[0.01, 0.01, 0.0, 0.01, 0.01, 0.0]
+        assert sorted(ours.intersection(b).tolist()) == sorted(tree.intersection(b)), model_id
+    assert {m: LitRegion(cat.models[m]).z_e for m in ("model_1", "model_4")} == pytest.approx(
+        {"model_1": 0.0, "model_4": -0.04}, abs=1e-9)
+
+
+def _full_frame_emitter_term(img, catalogue, poses, T_ref, ref_model, level=230.0, share_tol=0.1):
+    """emitter_overlap's definition computed over the whole frame (full-size masks, frame-wide
+    components), without its crops and shared projections: polygon IoU (in-image union) and,
+    with the lit share, ρ × IoU."""
+    from shapely.geometry import Polygon as P, box as sbox
+    from lampflow.stages.refinement import _densify, lit_region, visible_lit_mask
+    H, W = img.shape[:2]
+
+    def fill(uv):
+        mk = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(mk, [np.round(uv * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+        return mk.astype(bool)
+
+    proj = {m: CAM.project(T, _densify(np.asarray(catalogue.models[m].emitter_corners, float)))
+            for m, T in {**poses, "_ref": T_ref}.items() if m != "_ref"}
+    proj["_ref"] = CAM.project(T_ref, _densify(np.asarray(catalogue.models[ref_model].emitter_corners, float)))
+    _, lab = cv2.connectedComponents((img >= level).astype(np.uint8), connectivity=8)
+    touch = np.unique(lab[fill(proj["_ref"]) & (lab > 0)])
+    blob = np.isin(lab, touch[touch > 0])
+    raw, vis = {}, {}
+    for m, T in poses.items():
+        inter = float((fill(proj[m]) & blob).sum())
+        area = P(proj[m]).buffer(0).intersection(sbox(-0.5, -0.5, W - 0.5, H - 0.5)).area
+        raw[m] = inter / max(area + float(blob.sum()) - inter, 1.0)
+        po, frac, (u0, v0) = visible_lit_mask(CAM, T, lit_region(catalogue, m), img.shape)
+        obs = float((po & blob[v0:v0 + po.shape[0], u0:u0 + po.shape[1]]).sum()) / float(po.sum())
+        vis[m] = min(1.0, (min(frac, obs) + share_tol) / max(frac, obs)) * raw[m]
+    return raw, vis
+
+
+@pytest.mark.parametrize("case", ["whole", "cut_by_border"])
+def test_emitter_term_equals_its_full_frame_definition(catalogue, case):
+    """``emitter_overlap`` fills each model's polygon over its own bounding box only, reuses
+    the lit mask's projection of the opening and asks shapely once for all models' in-image
+    areas (s7g: the term's cost). On a rendered model_1 lamp — whole, and running out of the
+    image (``BORDER_T``, 49 % in view, where the crop meets the frame edge) — both the polygon
+    IoU and the lit-share term must equal the same quantities computed over the whole frame,
+    for the true model, a shorter model_2 and the louvred twin model_4."""
+    from lampflow.stages.refinement import emitter_overlap
+    if case == "whole":
+        model_id, yaw, tilt, t, seed = CASES[0]
+        T = lamp_pose(yaw, tilt, t)
+    else:
+        T, seed = BORDER_T, 2
+    img = render_lamp(catalogue.models["model_1"], T, seed)
+    T2 = T.copy()
+    T2[:3, 3] *= np.sqrt((0.58 * 0.16) / (1.23 * 0.16))
+    poses = {"model_1": T, "model_2": T2, "model_4": perturb(T, np.random.default_rng(5), 0.5, 0.005)}
+    T_ref = perturb(T, np.random.default_rng(3))
+    raw, vis = _full_frame_emitter_term(img, catalogue, poses, T_ref, "model_1")
+    got_raw = emitter_overlap(img, CAM, poses, catalogue, T_ref, "model_1", 230.0, in_image=True)
+    got_vis = emitter_overlap(img, CAM, poses, catalogue, T_ref, "model_1", 230.0, in_image=True,
+                              visible=True, share_tol=0.1)
+    assert list(got_raw) == list(poses) and list(got_vis) == list(poses)
+    assert got_raw == pytest.approx(raw, rel=1e-12, abs=1e-12), (got_raw, raw)
+    assert got_vis == pytest.approx(vis, rel=1e-12, abs=1e-12), (got_vis, vis)
+    assert raw["model_1"] > 0.8 and raw["model_2"] < 0.8 * raw["model_1"], raw
+    if case == "cut_by_border":  # the polygon really runs out of the frame
+        uv = CAM.project(T, np.asarray(catalogue.models["model_1"].emitter_corners, float))
+        assert uv[:, 1].max() > CAM.height, uv
