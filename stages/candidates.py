@@ -467,6 +467,8 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "louvre_border_clip": 0.3,
     "recessed_emitters": True,
     "recess_min_cells": 3,
+    "recess_short_side": 0.6,
+    "recess_short_max_reproj": 10.0,
     "lip_emitters": False,
     "min_blob_area_px": 20.0,
     "border_margin_px": 1.5,
@@ -2023,10 +2025,7 @@ def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.n
     x0 = np.r_[r0, T0[:3, 3]]
 
     def pose(x):
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(x[:3])[0]
-        T[:3, 3] = x[3:]
-        return T
+        return _pose(x[:3], x[3:])
 
     outline = _recessed_outline_fn(corners_O, recess_m, camera)     # = recessed_outline_px(·, undistorted=True)
 
@@ -2043,6 +2042,100 @@ def refine_recessed_pose(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.n
     if q is None or not T[2, 3] > 0:
         return None
     return T, float(np.sqrt(np.mean(np.sum((q - np.reshape(corners_px, (-1, 2))) ** 2, axis=1))))
+
+
+def _short_side_residuals(q: np.ndarray, obs: np.ndarray, side: int) -> tuple[np.ndarray, float]:
+    """Corner residuals (2k,) of the observed polygon ``obs`` against the lit outline ``q`` when
+    the observed side ``side`` (corners ``side``, ``side``+1) may stop short of the outline's:
+    those two corners are held to the lines of their other sides (perpendicular residual) and
+    only a corner *beyond* the outline's along that line counts (one-sided); the others as in
+    :func:`refine_recessed_pose`. Also the shortfall: the larger of the two corners' distances
+    short of the outline's corners, as a fraction of the adjacent sides' mean length."""
+    k = len(q)
+    r = q - obs
+    a_s, b_s = side, (side + 1) % k
+    short, lens = [], []
+    for j, o in ((a_s, (a_s - 1) % k), (b_s, (b_s + 1) % k)):     # corner j, its other side's far corner o
+        d = q[j] - q[o]
+        n = float(np.hypot(d[0], d[1]))
+        if n < 1e-9:
+            return r.ravel(), np.inf
+        d = d / n
+        e = obs[j] - q[j]
+        along = float(d @ e)                 # > 0: beyond the outline's corner (outside)
+        r[j] = (-(d[1] * e[0] - d[0] * e[1]), max(along, 0.0))
+        short.append(max(-along, 0.0))
+        lens.append(n)
+    return r.ravel(), max(short) / max(np.mean(lens), 1e-9)
+
+
+def refine_recessed_short_side(T0: np.ndarray, corners_O: np.ndarray, corners_px: np.ndarray, recess_m: float,
+                               camera, max_short: float) -> tuple[np.ndarray, float] | None:
+    """:func:`refine_recessed_pose` for a louvre chain whose outline stops short of the lit area on
+    one side (issue 5: near the blades' cut-off the thinnest cells fall below the threshold or are
+    opened away, so the chain's last cell is not the lit area's edge): each side in turn may be
+    short (:func:`_short_side_residuals`) — only the emitter's short sides (the blades lie across
+    its long axis, so the chain ends across it) and only the one farther from the camera at the
+    fitted pose (looking along the blades, the far cells are the thin ones) — by at most
+    ``max_short`` of the adjacent sides' length, and its two corners short by similar amounts (the
+    cells lie parallel to it: within a third of the shortfall + 1 px). With one side free the fit
+    has 6 residuals for 6 pose parameters, so its RMS is ~0 whenever it converges: those guards and
+    the pose filters are what reject a wrong fit, not the RMS (0.8 instead of 0.6 let wrong fits
+    through on the r40 route: 24 false detections in model_4 openings against 21).
+    Returns ``(T_C_O, RMS px of those residuals)`` of the best side, or None.
+    Hand-written one-sided residual: neither OpenCV nor scipy fits a polygon that may lie inside
+    a model's outline along one side only."""
+    obs = _pixels_undistorted(corners_px, camera)
+    k = len(obs)
+    r0 = cv2.Rodrigues(np.ascontiguousarray(T0[:3, :3]))[0].ravel()
+    x0 = np.r_[r0, T0[:3, 3]]
+
+    def pose(x):
+        return _pose(x[:3], x[3:])
+
+    outline = _recessed_outline_fn(corners_O, recess_m, camera)
+    if outline(T0) is None:
+        return None
+    P = np.asarray(corners_O, float)
+    L = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
+    short_sides = [i for i in range(k) if L[i] < 0.75 * L.max()]
+
+    def farthest(T):        # the short side farther from the camera (the sum of its corners' depths)
+        z = (P @ T[:3, :3].T + T[:3, 3])[:, 2]
+        return max(short_sides, key=lambda i: z[i] + z[(i + 1) % k])
+
+    best = None
+    first = farthest(T0)
+    # the far side at the starting pose first, the other only if that fit fails a guard (the
+    # fit may turn the pose over): on the r40 route ids 235/240 (233/238 with the first side
+    # alone); the stage's time 1.29x without this fit (1.15x with the first side alone; s7h)
+    for side in [first] + [i for i in short_sides if i != first]:
+        if best is not None:
+            break
+
+        def res(x, side=side):
+            q = outline(pose(x))
+            return np.full(obs.size, 1e3) if q is None else _short_side_residuals(q, obs, side)[0]
+
+        x = _lm_2point(res, x0, np.r_[[0.05] * 3, [0.05 * max(abs(T0[2, 3]), 0.1)] * 3], 20)
+        T = pose(x)
+        q = outline(T)
+        if q is None or not T[2, 3] > 0:
+            continue
+        rr, frac = _short_side_residuals(q, obs, side)
+        if not frac <= max_short:
+            continue
+        if farthest(T) != side:     # still the far side at the fitted pose
+            continue
+        # the two shortfalls alike (the chain's end cell parallel to the outline's side)
+        d = [q[j] - obs[j] for j in (side, (side + 1) % k)]
+        s2 = [float(np.hypot(*v)) for v in d]
+        if abs(s2[0] - s2[1]) > max(s2) / 3.0 + 1.0:
+            continue
+        rms = float(np.sqrt(np.mean(np.sum(rr.reshape(-1, 2) ** 2, axis=1))))
+        if best is None or rms < best[1]:
+            best = (T, rms)
+    return best
 
 
 # --------------------------------------------------------------------------- bezel lips
@@ -2296,6 +2389,12 @@ def detect_candidates(frame: np.ndarray, camera, catalogue, params: dict[str, An
                             tol = 10.0 * float(p_blob["max_reproj_px"])
                             sols = [refine_recessed_pose(T, corners_O, img, rec, camera) or (T, e)
                                     if np.all(np.isfinite(T)) and e <= tol else (T, e) for T, e in sols]
+                            short_frac = float(p["recess_short_side"])
+                            if short_frac > 0:  # the chain may stop short of the lit area on one side
+                                sols = [min((refine_recessed_short_side(T, corners_O, img, rec, camera, short_frac)
+                                             or (T, e)), (T, e), key=lambda t: t[1]) if np.all(np.isfinite(T)) and e > float(p_blob["max_reproj_px"])
+                                        and e <= float(p["recess_short_max_reproj"]) * float(p_blob["max_reproj_px"])
+                                        else (T, e) for T, e in sols]
                         gravity = R_W_C is not None and p["gravity_pnp"] and cut_k is None
                         horizontal = False      # sols are the horizontal-emitter solve's
                         while sols:

@@ -1101,3 +1101,39 @@ def test_issue10_blobs_in_the_mask_box_equal_those_of_the_whole_frame():
             assert u["bbox"] == tuple(np.add(v["bbox"], [-ox, -oy, -ox, -oy]).tolist())
             assert u["peak"] == v["peak"] and u["n_contours"] == v["n_contours"]
     assert find_blobs(np.zeros((48, 64), np.uint8)) == []
+
+
+# camera 1.5 m from a model_4 at (elevation, azimuth) deg, near the louvre's cut-off: the
+# thinnest cells at the far end are lost, so the chain's outline stops 40–55 % of the lamp's
+# length short of its lit area (the r40 route's frames 30, 38, 81, 105, 176: 16 accepted
+# false detections, the chain fitted as model_2/model_3), and the two-sided recessed fit
+# misses the reprojection tolerance (6.5–36 px)
+SHORT_CHAIN_VIEWS = [(32.0, 0.0), (29.0, 15.0), (36.0, 15.0)]
+
+
+@pytest.mark.parametrize("el_az", SHORT_CHAIN_VIEWS)
+def test_louvre_chain_short_of_its_lit_area_keeps_model_4(catalogue, el_az):
+    model = catalogue["model_4"]
+    el, az = np.radians(el_az)
+    d = 1.5
+    cam_W = [-d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), 2.5 - d * np.sin(el)]
+    T_true = lamp_pose_C(cam_W)
+    img = render_recessed([(model, T_true)])
+    gt = CAM800.project(T_true, model.emitter_corners)
+    dist = float(np.linalg.norm(T_true[:3, 3]))
+
+    def own(params):
+        df = detect_candidates(img, CAM800, catalogue, params)["candidates"]
+        assert df[df.blob_area_px >= DEFAULT_PARAMS["min_blob_area_px"]].blob_id.nunique() == 1
+        return df[df.kept & (df.model_id == "model_4")]
+
+    old = own({"recess_short_side": 0.0})
+    assert len(old) == 0                                    # only wrong-model rows are kept
+    new = own({})
+    assert len(new)
+    best = new.iloc[int(np.argmin([corner_error_px(np.array(json.loads(c)), gt) for c in new.corners_px]))]
+    assert abs(best.distance_m - dist) < 0.05 * dist
+    T = pose_from_row(best)
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.05 * dist
+    assert corner_error_px(np.array(json.loads(best.corners_px)), gt) < 0.05 * float(np.ptp(gt[:, 1]))
+    assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]) < 5.0
