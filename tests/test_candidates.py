@@ -620,6 +620,16 @@ def test_louvre_groups_pairs_cells_not_lamps():
     assert louvre_groups(uneven, [True, True]) == []
 
 
+def rendered_model_4_view(catalogue, el_az, d: float = 1.5):
+    """(model_4, its T_C_O, the rendered frame) with the camera ``d`` m from the lamp at
+    (elevation, azimuth from the lamp's long axis) degrees."""
+    model = catalogue["model_4"]
+    el, az = np.radians(el_az)
+    cam_W = [-d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), 2.5 - d * np.sin(el)]
+    T_true = lamp_pose_C(cam_W)
+    return model, T_true, render_recessed([(model, T_true)])
+
+
 # camera 1.5 m from a model_4 at (elevation, azimuth from the lamp's long axis) deg, a few
 # degrees above the louvre's cut-off: the last cell before the frame wall is a 1–2 px sliver
 # of lit reflector (the r40 route's frames 10, 102, 105, 221: 13 accepted false lamps)
@@ -629,12 +639,8 @@ SLIVER_VIEWS = [(26.0, 0.0), (28.0, 15.0), (32.0, 15.0)]
 @pytest.mark.parametrize("el_az", SLIVER_VIEWS)
 def test_louvre_end_sliver_joins_its_chain_not_a_far_lamp(catalogue, el_az):
     from shapely.geometry import Polygon
-    model = catalogue["model_4"]
-    el, az = np.radians(el_az)
     d = 1.5
-    cam_W = [-d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), 2.5 - d * np.sin(el)]
-    T_true = lamp_pose_C(cam_W)
-    img = render_recessed([(model, T_true)])
+    model, T_true, img = rendered_model_4_view(catalogue, el_az, d)
     opening = Polygon(CAM800.project(T_true, model.emitter_corners)).buffer(2.0)
 
     def blobs_and_far(params):
@@ -1113,12 +1119,7 @@ SHORT_CHAIN_VIEWS = [(32.0, 0.0), (29.0, 15.0), (36.0, 15.0)]
 
 @pytest.mark.parametrize("el_az", SHORT_CHAIN_VIEWS)
 def test_louvre_chain_short_of_its_lit_area_keeps_model_4(catalogue, el_az):
-    model = catalogue["model_4"]
-    el, az = np.radians(el_az)
-    d = 1.5
-    cam_W = [-d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), 2.5 - d * np.sin(el)]
-    T_true = lamp_pose_C(cam_W)
-    img = render_recessed([(model, T_true)])
+    model, T_true, img = rendered_model_4_view(catalogue, el_az)
     gt = CAM800.project(T_true, model.emitter_corners)
     dist = float(np.linalg.norm(T_true[:3, 3]))
 
