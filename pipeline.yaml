@@ -138,6 +138,10 @@ stages:
       store_smooth: residual    # refinement's smoothed DT3: residual = int16 float32-minus-float16 bits of DT3, rebuilt bit-exact by tensors.roi_array;
                                 # vs float32 (dt3_smooth stored), lab s303 / demo 30 frames (/tmp/s6d/ab.py): 2.75 -> 1.36 / 2.14 -> 1.03 MB/frame, write CPU
                                 # 0.66x / 0.68x, stage+readers CPU 0.91x / 0.85x, same bits in; float16 = lossy. (DT3 is stored float16, IDT3 not at all: roi_tensors integrates)
+      store_dt3: windows        # windows = only the per-bin DT windows (float32, ~6 % of N*h*w), DT3 / smoothed DT3 rebuilt by the readers with the stage's kernel, same bits;
+                                # float16 = the float16 DT3 + store_smooth. Lab s303 120 frames, HEAD vs this, engine tasks re-run with 1 thread (/tmp/s8c/h/ab2.sh, 2+2 rounds,
+                                # load 1.2-1.4): on disk 1.86 -> 0.08 MB/frame; CPU ms/frame tensors 71.0 -> 26.6, selection 32.5 -> 30.0, refinement 123.7 -> 101.6 (0.70x
+                                # together, with that session's engine split and zarr fast paths); selection, detections, fusion and gbXML identical
     code: [stages/tensors.py, lampflow/chamfer.py, lampflow/templatedb.py]
 
   selection:

@@ -16,8 +16,8 @@ the same process, alternating on the same image with the same 60 bins:
 * ROIs: the ``tensors`` stage with ``parallel_rois=1`` (sub-step times summed over
   the frame's ROIs: the "ROIs" row; :func:`lampflow.chamfer.build_tensors` with IDT3 and
   the float32 smoothing, as the paper's table counts them), beside it the CPU of what the
-  stage actually computes (``roi_stored_ms_median``: the fused float16 + ``store_smooth``
-  pass of :func:`lampflow.chamfer.stored_tensors`, no IDT3), and the wall clock of the same ROIs' tensors
+  stage actually computes (``roi_stored_ms_median``: :func:`lampflow.chamfer.stored_tensors`
+  in the stage's ``store_dt3`` / ``store_smooth`` form, no IDT3), and the wall clock of the same ROIs' tensors
   in a pool of 2 threads (PAR; the serial wall clock is reported beside it),
 * openfdcm 0.10.0 (``pip install openfdcm==0.10.0``, benchmark-only): its
   ``build_cpu_featuremap`` — per-orientation DT, orientation propagation and line
@@ -301,8 +301,8 @@ def main(argv=None) -> int:
                         "cpu": {s_: sum(x.cpu_ms[s_] for x in res_r) for s_ in STEPS},
                         "serial_wall": serial_wall})
             del res_r
-            # what the stage computes: float16 DT3 + its stored smoothing form, one fused pass
-            # (chamfer.stored_tensors; no IDT3 — the reader integrates)
+            # what the stage computes: its stored form (chamfer.stored_tensors: the DT windows,
+            # or float16 DT3 + the smoothing form; no IDT3 — the readers rebuild / integrate)
             res_s = build_roi_tensors(img, boxes, p, workers=1, stored=True)
             stored.append(sum(x.cpu_ms["total"] for x in res_s))
             del res_s
@@ -350,6 +350,7 @@ def main(argv=None) -> int:
         "roi_ms_median": med([x["roi"]["total"] for x in rows]),
         "roi_stored_ms_median": med(col("roi_stored_cpu")),  # the stage's stored form (store_smooth)
         "store_smooth": p["store_smooth"],
+        "store_dt3": p.get("store_dt3", "float16"),
         "roi_over_whole": mean(col("ratio")),
         "roi_over_whole_median": med(col("ratio")),
         "whole_wall_ms_median": med([x["whole_wall"]["total"] for x in rows]),
@@ -437,8 +438,8 @@ def main(argv=None) -> int:
           f"on the {len(multi)} multi-ROI frames {res['par_over_serial_multi_roi_mean']:.3f}); "
           f"{res['rois_per_frame_median']:.0f} ROIs/frame covering {100 * res['roi_area_fraction_mean']:.1f} % "
           f"of the frame; ROI planning {res['roi_plan_ms_median']:.1f} ms/frame (not in TOTAL)")
-    print(f"ROIs as the stage computes them (store_smooth: {res['store_smooth']}; float16 DT3 + stored smoothing "
-          f"form, no IDT3): {res['roi_stored_ms_median']:.1f} ms/frame CPU (median) vs the ROIs row's "
+    print(f"ROIs as the stage computes them (store_dt3: {res['store_dt3']}, store_smooth: {res['store_smooth']}; "
+          f"no IDT3): {res['roi_stored_ms_median']:.1f} ms/frame CPU (median) vs the ROIs row's "
           f"{res['roi_ms_median']:.1f}")
     print("ROI/whole per sub-step (mean over frames): " + ", ".join(
         f"{k} {v:.3f}" for k, v in res["roi_over_whole_steps_mean"].items()))

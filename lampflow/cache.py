@@ -527,7 +527,55 @@ def _plan_write(tree: ArrayTree, spec: str) -> tuple[dict, list]:
             groups.setdefault("/".join(parts[:i]), {})
     if any(k in groups for k, _ in arrays):
         raise _Generic("a path is both a group and an array")
-    return groups, [(k, arr, _array_meta(arr, spec)) for k, arr in arrays]
+    return groups, [(k, arr, _own_write(arr, spec) or _array_meta(arr, spec)) for k, arr in arrays]
+
+
+class _OwnWrite(tuple):
+    """An array written in the cache's own layout (:func:`_own_write`): ``(document bytes,
+    chunk key, numcodecs compressor or None)``."""
+
+
+@functools.lru_cache(maxsize=128)
+def _own_template(dtype: np.dtype, ndim: int, spec: str):
+    """``(document dict, numcodecs compressor or None)`` of :func:`_array_template`'s arrays when
+    they are the cache's own layout (:func:`_own_layout`), else None: the document zarr's
+    ``to_dict`` gives (shape and chunk shape put in per array) and the codec object zarr's own
+    ``_encode_sync`` calls."""
+    try:
+        t = _array_template(dtype, ndim, spec)
+    except (_Generic, TypeError, ValueError):
+        return None
+    doc = t.to_dict()
+    one = [1] * ndim
+    probe = json.loads(json.dumps(dict(doc, shape=one, chunk_grid={"name": "regular",
+                                                                   "configuration": {"chunk_shape": one}}),
+                                  allow_nan=True))
+    own = _own_layout(probe)
+    if own is None:
+        return None
+    num = None if own[2] is None else (t.codecs[1]._zstd_codec if own[2] == "zstd" else t.codecs[1]._blosc_codec)
+    return doc, num
+
+
+def _own_write(arr: np.ndarray, spec: str) -> _OwnWrite | None:
+    """The files of ``arr`` in the cache's own layout (one chunk, the array's native bytes, then
+    zstd / blosc / nothing), built without zarr's metadata class and codec pipeline — the same
+    bytes, which ``tests/test_engine.py`` compares with zarr's own writes; None when ``arr``
+    is not written in that layout (several chunks, no elements, another byte order or dtype).
+    Why: the metadata object, its JSON and the codec pipeline cost ~150 us per array, most
+    of a small array's write (lab tensors frames hold up to ~20; /tmp/s8c/h/io.py)."""
+    if (arr.dtype.kind not in "biuf" or not arr.dtype.isnative or arr.size == 0
+            or _chunk_shape(arr) != arr.shape):   # (zarr stores a big-endian array's bytes little-endian)
+        return None
+    t = _own_template(arr.dtype, arr.ndim, spec)
+    if t is None:
+        return None
+    from zarr.core.config import config
+
+    doc, num = t
+    d = dict(doc, shape=arr.shape, chunk_grid={"name": "regular", "configuration": {"chunk_shape": arr.shape}})
+    body = json.dumps(d, allow_nan=True, indent=config.get("json_indent")).encode()
+    return _OwnWrite((body, "/".join(["c"] + ["0"] * arr.ndim), num))
 
 
 _ENCODE_POOL: dict[str, Any] = {}
@@ -581,6 +629,12 @@ def _write_zarr_sync(path: Path, prefix: str, plan: tuple[dict, list]) -> None:
 
     def one(item):
         k, arr, meta = item
+        if isinstance(meta, _OwnWrite):      # the cache's own layout: the same files, built directly
+            body, ckey, num = meta
+            store.set_sync(key(k, "zarr.json"), proto.buffer.from_bytes(body))
+            raw = arr.reshape(-1).view(np.uint8)
+            store.set_sync(key(k, ckey), proto.buffer.from_bytes(raw.tobytes() if num is None else num.encode(raw)))
+            return
         store.set_sync(key(k, "zarr.json"), meta.to_buffer_dict(proto)["zarr.json"])
         if arr.size:
             for ck, buf in _encode_chunks(meta, arr):
@@ -594,17 +648,71 @@ def _write_zarr_sync(path: Path, prefix: str, plan: tuple[dict, list]) -> None:
         list(pool.map(one, arrays))
 
 
+#: zarr v3 ``data_type`` names of the numpy dtypes the cache's own layout is read for directly
+_PLAIN_DTYPES = {n: np.dtype(n) for n in ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16",
+                                          "uint32", "uint64", "float16", "float32", "float64")}
+_ARRAY_KEYS = {"shape", "data_type", "chunk_grid", "chunk_key_encoding", "fill_value", "codecs", "attributes",
+               "zarr_format", "node_type", "storage_transformers"}
+_FLOAT_FILLS = {"NaN": float("nan"), "Infinity": float("inf"), "-Infinity": float("-inf")}
+
+
+def _own_layout(doc: dict) -> tuple | None:
+    """``(shape, dtype, compressor, fill_value)`` of an array document in the layout the cache
+    writes (:func:`_array_template`: one chunk, default chunk keys, a plain numeric dtype, the
+    bytes codec in this machine's order, then zstd, blosc or nothing), None for any other
+    document (then zarr's metadata class reads it). Why: ``ArrayV3Metadata.from_dict`` and its
+    codec checks cost ~85 us per array, about half of a small array's read, and a lab frame's
+    tensors hold up to ~20 small arrays read by two stages (/tmp/s8c/h/io.py)."""
+    import sys
+
+    if not _ARRAY_KEYS.issuperset(doc) or doc.get("storage_transformers", []) != [] \
+            or doc.get("attributes", {}) not in ({}, None):
+        return None
+    dtype = _PLAIN_DTYPES.get(doc.get("data_type")) if isinstance(doc.get("data_type"), str) else None
+    shape = doc.get("shape")
+    if dtype is None or not isinstance(shape, list) or not all(type(s) is int and s >= 0 for s in shape):
+        return None
+    if doc.get("chunk_grid") != {"name": "regular", "configuration": {"chunk_shape": shape}} \
+            or doc.get("chunk_key_encoding") != {"name": "default", "configuration": {"separator": "/"}}:
+        return None
+    codecs = doc.get("codecs")
+    if not isinstance(codecs, list) or not 1 <= len(codecs) <= 2 or not isinstance(codecs[0], dict) \
+            or codecs[0].get("name") != "bytes":
+        return None
+    endian = (codecs[0].get("configuration") or {}).get("endian")
+    if set(codecs[0]) - {"name", "configuration"} or (dtype.itemsize > 1 and endian != sys.byteorder) \
+            or (dtype.itemsize == 1 and endian not in (None, "little", "big")):
+        return None
+    comp = None
+    if len(codecs) == 2:
+        c = codecs[1]
+        if not isinstance(c, dict) or set(c) - {"name", "configuration"} or c.get("name") not in ("zstd", "blosc"):
+            return None
+        comp = c["name"]
+    fill = doc.get("fill_value")
+    if isinstance(fill, str) and dtype.kind == "f":
+        fill = _FLOAT_FILLS.get(fill)
+    if type(fill) not in (int, float, bool) or (dtype.kind in "biu" and type(fill) is float):
+        return None
+    return tuple(shape), dtype, comp, fill
+
+
 class _StoredArray:
     """One array of a zarr v3 store, read through zarr's metadata class, its synchronous
-    store read and its codecs' ``_decode_sync``; ``a[...]`` decodes it."""
+    store read and its codecs' ``_decode_sync``; ``a[...]`` decodes it. An array in the
+    cache's own layout (:func:`_own_layout`) is read without zarr's metadata class."""
 
-    __slots__ = ("store", "key", "meta")
+    __slots__ = ("store", "key", "meta", "own")
 
     def __init__(self, store, key: str, doc: dict):
         from zarr.abc.codec import SupportsSyncCodec
         from zarr.core.chunk_grids import RegularChunkGrid
         from zarr.core.metadata.v3 import ArrayV3Metadata
 
+        self.own = _own_layout(doc)
+        if self.own is not None:
+            self.store, self.key, self.meta = store, key, None
+            return
         try:
             meta = ArrayV3Metadata.from_dict(doc)
         except (TypeError, ValueError, KeyError) as exc:   # zarr's own reader reports it
@@ -616,11 +724,15 @@ class _StoredArray:
 
     @property
     def shape(self) -> tuple[int, ...]:
-        return tuple(self.meta.shape)
+        return self.own[0] if self.own is not None else tuple(self.meta.shape)
 
     def __getitem__(self, sel) -> np.ndarray:
         if sel is not Ellipsis:
             raise IndexError("a stored array is read whole: a[...]")
+        if self.own is not None:
+            shape, dtype, comp, fill = self.own
+            ckey = "/".join(["c"] + ["0"] * len(shape))
+            return self._decode_chunk(f"{self.key}/{ckey}" if self.key else ckey, shape, dtype, comp, fill)
         meta = self.meta
         dtype = meta.dtype.to_native_dtype()
         out = self._decode_into_fresh(dtype)
@@ -674,21 +786,27 @@ class _StoredArray:
             return None
         ckey = meta.encode_chunk_key((0,) * len(meta.shape))
         ckey = f"{self.key}/{ckey}" if self.key else ckey
-        out = np.empty(meta.shape, dtype=dtype)
+        comp = None if len(codecs) == 1 else "zstd" if isinstance(codecs[1], ZstdCodec) else "blosc"
+        return self._decode_chunk(ckey, tuple(meta.shape), dtype, comp, meta.fill_value)
+
+    def _decode_chunk(self, ckey: str, shape: tuple, dtype: np.dtype, comp: str | None, fill) -> np.ndarray:
+        """The one chunk ``ckey`` (bytes codec in native order, then ``comp``: zstd, blosc or None)
+        decoded into a fresh array; a chunk never written gives the fill value."""
+        out = np.empty(shape, dtype=dtype)
         dest = out.reshape(-1).view(np.uint8)
-        if len(codecs) == 1:        # uncompressed: the file read straight into the array
+        if comp is None:            # uncompressed: the file read straight into the array
             try:
                 with open(Path(self.store.root) / ckey, "rb") as fh:
                     n = fh.readinto(dest)
                     if n != dest.nbytes or fh.read(1):
                         raise ValueError(f"{ckey}: {os.fstat(fh.fileno()).st_size} bytes, expected {dest.nbytes}")
             except FileNotFoundError:
-                return np.full(meta.shape, meta.fill_value, dtype=dtype)   # never written: the fill value
+                return np.full(shape, fill, dtype=dtype)   # never written: the fill value
             return out
         raw = self.store.get_sync(ckey)
         if raw is None:
-            return np.full(meta.shape, meta.fill_value, dtype=dtype)
-        if isinstance(codecs[1], ZstdCodec):
+            return np.full(shape, fill, dtype=dtype)
+        if comp == "zstd":
             from numcodecs.zstd import decompress
         else:
             from numcodecs.blosc import decompress

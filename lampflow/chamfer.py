@@ -38,7 +38,10 @@ penalty_px_per_bin=0.5, dt_mask="precise", smooth=True, min_segment_px=0.0)``
     stored form, :func:`build_tensors` + the casts in one fused pass (same bits): float16 DT3 and
     the smoothed DT3 (float32 / float16), or ``dt3_res`` (int16: float32 bits of DT3 minus those
     of its float16); ``dt3_from_residual`` / ``smooth_from_residual`` give the float32 DT3 / the
-    float32 smoothed DT3 back bit for bit.
+    float32 smoothed DT3 back bit for bit; ``store="windows"`` keeps only the per-bin DT windows
+    (``dt_windows``, ``dt_windows_meta``: ~6 % of N·h·w on lab frames), from which
+    :func:`dt3_from_windows` runs the recursion and conversion again (the same kernel, so the
+    same bits as the other layouts' arrays) — the tensors stage's default storage.
 ``sample_tensor(tensor, origin, u, v, theta)``: bilinear in (u, v), linear-cyclic in
     orientation (D2CO's residual lookup); off-tensor points get ``truncate_px``.
 ``direction_bin(theta, n_bins)`` / ``normal_to_direction(phi)``.
@@ -102,7 +105,7 @@ __all__ = [
     "orientation_recursion", "integral_images", "smooth_orientation",
     "minor_offsets", "segment_costs", "template_cost", "sample_tensor", "segment_tensors",
     "shift_costs", "raster_segments", "segment_costs_direct", "float16_tensors",
-    "stored_tensors", "dt3_from_residual", "smooth_from_residual",
+    "stored_tensors", "dt3_from_residual", "smooth_from_residual", "dt3_from_windows",
 ]
 
 
@@ -850,8 +853,17 @@ class DistanceTensors:
     #: only from :func:`stored_tensors` with ``store="residual"``: (N, h, w) int16 (int32 if
     #: needed) float32 bits of DT3 minus those of its float16 ``dt3``
     dt3_res: np.ndarray | None = None
+    #: only from :func:`stored_tensors` with ``store="windows"`` (then ``dt3`` is None): the
+    #: per-bin DT windows, flat float32 (each window's min(DT, truncate_px), row-major, in window
+    #: order), their (G, 5) int32 rows bin, x0, y0, x1, y1 (ROI px, x1/y1 exclusive), and the
+    #: tensor's (N, h, w); :func:`dt3_from_windows` gives DT3 / the smoothed DT3 from them
+    dt_windows: np.ndarray | None = None
+    dt_windows_meta: np.ndarray | None = None
+    windows_shape: tuple | None = None
 
     def _shape(self):
+        if self.dt3 is None and self.idt3 is None and self.windows_shape is not None:
+            return tuple(self.windows_shape)
         return (self.dt3 if self.dt3 is not None else self.idt3).shape
 
     @property
@@ -929,7 +941,9 @@ def build_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = Non
 
 # --------------------------------------------------------------------------- stored form, fused
 #: ``store`` modes of :func:`stored_tensors` (kernel codes)
-_STORE_MODES = {"float32": 0, "float16": 1, "residual": 2}
+_STORE_MODES = {"float32": 0, "float16": 1, "residual": 2, "windows": -1}
+#: :func:`_rows_kernel` modes of the readers of ``store="windows"`` (:func:`dt3_from_windows`)
+_MODE_F16_ONLY, _MODE_SMOOTH_ONLY = 3, 4
 _F16_TABLE_BITS = _F16_TABLE.view(np.uint32)
 
 
@@ -975,8 +989,9 @@ def _rows_kernel(buf, meta, h, t, d, mode, row, row_bits, srow, srow_bits, tbits
     # _recursion_kernel — the same operations on each pixel in the same order, so the same
     # bits — then d16 = float16 bits of DT3 and, by ``mode``: 0 aux32 = smoothed DT3
     # (_smooth_kernel's expression), 1 aux16 = its float16 bits, 2 aux16 = the residual
-    # int16 (float32 bits of DT3 − float32 bits of its float16). Returns False when a
-    # residual does not fit int16 (the caller then recomputes it in int32).
+    # int16 (float32 bits of DT3 − float32 bits of its float16); the readers of the windows
+    # layout: 3 d16 only, 4 aux32 only (the smoothed DT3 of mode 0, no d16: pass d16 empty).
+    # Returns False when a residual does not fit int16 (the caller then recomputes it in int32).
     n, w = row.shape
     G = meta.shape[0]
     steps = n + n // 2  # 1.5 cycles each way (FDCM)
@@ -1012,8 +1027,8 @@ def _rows_kernel(buf, meta, h, t, d, mode, row, row_bits, srow, srow_bits, tbits
             b_ = (i + 1) % n
             other = False
             ub = row_bits[i]
-            dd = d16[i, y]  # 1-d rows: the pixel loops below vectorize (3-d stores did not: 3x slower)
             if mode == 2:  # (and the mode tests stay outside the pixel loops)
+                dd = d16[i, y]  # 1-d rows: the pixel loops below vectorize (3-d stores did not: 3x slower)
                 rr = aux16[i, y]
                 for x in range(w):
                     hb, back, o = _f16_fast(ub[x])
@@ -1021,7 +1036,8 @@ def _rows_kernel(buf, meta, h, t, d, mode, row, row_bits, srow, srow_bits, tbits
                     dd[x] = hb
                     rr[x] = r
                     other |= o | (r < -32768) | (r > 32767)
-            else:
+            elif mode != 4:
+                dd = d16[i, y]
                 for x in range(w):
                     hb, back, o = _f16_fast(ub[x])
                     dd[x] = hb
@@ -1036,7 +1052,7 @@ def _rows_kernel(buf, meta, h, t, d, mode, row, row_bits, srow, srow_bits, tbits
                             fits = False
                             r = 0
                         aux16[i, y, x] = r
-            if mode == 0:
+            if mode == 0 or mode == 4:
                 ss = aux32[i, y]
                 ra, rb, ri = row[a_], row[b_], row[i]
                 for x in range(w):
@@ -1064,6 +1080,16 @@ def _from_residual_kernel(d16, res, tbits, out_bits):
         out_bits[p] = np.uint32(np.int64(tbits[d16[p]]) + np.int64(res[p]))
 
 
+def _stored_times(t, c):
+    """stored_tensors' (timings_ms, cpu_ms) from its wall and thread-time ticks."""
+    names = ("edge", "dist", "rec")
+    timings = {k: 1e3 * (b - a) for k, a, b in zip(names, t[:-1], t[1:])}
+    cpu = {k: 1e3 * (b - a) for k, a, b in zip(names, c[:-1], c[1:])}
+    for dct, s in ((timings, t), (cpu, c)):
+        dct.update(integ=0.0, smth=0.0, total=1e3 * (s[-1] - s[0]))
+    return timings, cpu
+
+
 def stored_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = None, *,
                    n_bins: int = 60, truncate_px: float = 30.0, penalty_px_per_bin: float = 0.5,
                    dt_mask="precise", min_segment_px: float = 0.0,
@@ -1074,7 +1100,10 @@ def stored_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = No
     ``store``: ``"float32"`` ``dt3_smooth`` = ``build_tensors(...).dt3_smooth`` (same bits);
     ``"float16"`` its float16; ``"residual"`` no ``dt3_smooth`` but ``dt3_res``, from which
     :func:`dt3_from_residual` gives back the float32 DT3 bit for bit (and
-    :func:`smooth_from_residual` the float32 smoothed DT3). ``idt3`` is None.
+    :func:`smooth_from_residual` the float32 smoothed DT3). ``idt3`` is None. ``"windows"``: no
+    tensor at all (``dt3`` None) but the per-bin DT windows (``dt_windows``, ``dt_windows_meta``,
+    ``windows_shape``), from which :func:`dt3_from_windows` computes ``dt3`` or the float32
+    ``dt3_smooth`` (same bits); ``rec`` is then the windows' packing only.
 
     Same steps as :func:`build_tensors`, but after the per-window DTs (:func:`_window_dts`)
     the truncation, orientation recursion and storage conversion run image row by image row
@@ -1107,6 +1136,15 @@ def stored_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = No
     buf, meta = _window_dts(windows, truncate_px, dt_mask)
     tick()
     mode = _STORE_MODES[store]
+    if mode < 0:  # windows: packed for storage, the recursion is the readers' (dt3_from_windows)
+        packed, wmeta = _pack_windows(buf, meta, float(truncate_px))
+        tick()
+        timings, cpu = _stored_times(t, c)
+        return DistanceTensors(dt3=None, idt3=None, dt3_smooth=None, origin=(x0, y0),
+                               truncate_px=float(truncate_px), penalty_px_per_bin=float(penalty_px_per_bin),
+                               segments=segs + np.array([x0, y0, x0, y0], np.float32),
+                               timings_ms=timings, cpu_ms=cpu, dt_windows=packed, dt_windows_meta=wmeta,
+                               windows_shape=(int(n_bins), int(h), int(w)))
     row = np.empty((n_bins, w), np.float32)
     srow = np.empty(w, np.float32)
     d16 = np.empty((n_bins, h, w), np.uint16)
@@ -1127,17 +1165,56 @@ def stored_tensors(image: np.ndarray, box: tuple[int, int, int, int] | None = No
             res = (T.dt3.view(np.int32).astype(np.int64)
                    - _F16_TABLE_BITS[d16].astype(np.int64)).astype(np.int32)
     tick()
-    names = ("edge", "dist", "rec")
-    timings = {k: 1e3 * (b - a) for k, a, b in zip(names, t[:-1], t[1:])}
-    cpu = {k: 1e3 * (b - a) for k, a, b in zip(names, c[:-1], c[1:])}
-    for dct, s in ((timings, t), (cpu, c)):
-        dct.update(integ=0.0, smth=0.0, total=1e3 * (s[-1] - s[0]))
+    timings, cpu = _stored_times(t, c)
     return DistanceTensors(dt3=dt3, idt3=None,
                            dt3_smooth=(aux32 if mode == 0 else aux16.view(np.float16) if mode == 1 else None),
                            origin=(x0, y0), truncate_px=float(truncate_px),
                            penalty_px_per_bin=float(penalty_px_per_bin),
                            segments=segs + np.array([x0, y0, x0, y0], np.float32),
                            timings_ms=timings, cpu_ms=cpu, dt3_res=res)
+
+
+def _pack_windows(buf: np.ndarray, meta: np.ndarray, truncate_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_window_dts`' buffer without its alignment gaps, each value min(DT, truncate_px)
+    (what :func:`_rows_kernel` takes from it: ``v if v < t else t``), and the (G, 5) int32 rows
+    bin, x0, y0, x1, y1 of its windows."""
+    sizes = (meta[:, 3] - meta[:, 1]) * (meta[:, 4] - meta[:, 2])
+    if len(meta) == 0:
+        return np.zeros(0, np.float32), np.zeros((0, 5), np.int32)
+    idx = np.concatenate([np.arange(o, o + s) for o, s in zip(meta[:, 5].tolist(), sizes.tolist())])
+    packed = np.minimum(buf[idx], np.float32(truncate_px))
+    return packed, np.ascontiguousarray(meta[:, :5], np.int32)
+
+
+def dt3_from_windows(windows: np.ndarray, meta: np.ndarray, shape, truncate_px: float,
+                     penalty_px_per_bin: float, out: str = "float16") -> np.ndarray:
+    """DT3 from :func:`stored_tensors` ``store="windows"``' per-bin DT windows, by the kernel
+    that computes the other layouts (:func:`_rows_kernel`: truncation, orientation recursion,
+    conversion; the same operations in the same order, so the same bits). ``out``:
+    ``"float16"`` (N, h, w) float16 = ``stored_tensors(...).dt3`` (the selection's DT3);
+    ``"smooth"`` (N, h, w) float32 = ``build_tensors(...).dt3_smooth`` (refinement's)."""
+    n, h, w = (int(v) for v in shape)
+    m = np.ascontiguousarray(meta, np.int64).reshape(-1, 5)
+    buf = np.ascontiguousarray(windows, np.float32).reshape(-1)
+    sizes = (m[:, 3] - m[:, 1]) * (m[:, 4] - m[:, 2])
+    if ((m[:, 3] < m[:, 1]) | (m[:, 4] < m[:, 2]) | (m[:, 0] < 0) | (m[:, 0] >= n) | (m[:, 1] < 0)
+            | (m[:, 2] < 0) | (m[:, 3] > w) | (m[:, 4] > h)).any() or int(sizes.sum()) != buf.size:
+        # (the kernel does not check its indices: a window outside the tensor is refused here)
+        raise ValueError(f"windows {buf.shape} / meta {m.shape} do not describe a {shape} tensor")
+    kmeta = np.concatenate([m, (np.cumsum(sizes) - sizes)[:, None]], axis=1)
+    row = np.empty((n, w), np.float32)
+    srow = np.empty(w, np.float32)
+    if out == "float16":
+        mode, d16, aux32 = _MODE_F16_ONLY, np.empty((n, h, w), np.uint16), np.empty((0, 0, 0), np.float32)
+    elif out == "smooth":
+        mode, d16, aux32 = _MODE_SMOOTH_ONLY, np.empty((0, 0, 0), np.uint16), np.empty((n, h, w), np.float32)
+    else:
+        raise ValueError(f"out must be 'float16' or 'smooth', not {out!r}")
+    if n and h and w:
+        _rows_kernel(buf, kmeta, h, np.float32(truncate_px), np.float32(penalty_px_per_bin), mode, row,
+                     row.view(np.uint32), srow, srow.view(np.uint32), _F16_TABLE_BITS, d16, aux32,
+                     np.empty((0, 0, 0), np.int16))
+    return d16.view(np.float16) if mode == _MODE_F16_ONLY else aux32
 
 
 def dt3_from_residual(dt3_f16: np.ndarray, res: np.ndarray) -> np.ndarray:

@@ -845,6 +845,22 @@ class _FrameGroups:
         return read_zarr(self.path, f"frame_{fid}", lazy=True)
 
 
+def _rows_per_frame(v: pd.DataFrame) -> dict:
+    """``{frame_id: its rows without frame_id, index reset}``: what
+    ``{fid: g.drop(columns="frame_id").reset_index(drop=True) for fid, g in v.groupby("frame_id")}``
+    gives (same keys, order, rows, dtypes), from one drop and a slice per frame when the rows are
+    in frame order, as the engine writes them (a drop per group cost ~0.5 ms per frame and input;
+    measured 15 ms per 32-frame batch and input, /tmp/s8c/h/grouping.py); otherwise by groupby."""
+    fid = v["frame_id"].to_numpy()
+    if len(fid) == 0 or not (fid[1:] >= fid[:-1]).all() or pd.isna(fid).any():
+        return {k: g.drop(columns="frame_id").reset_index(drop=True) for k, g in v.groupby("frame_id")}
+    body = v.drop(columns="frame_id")
+    starts = np.flatnonzero(np.r_[True, fid[1:] != fid[:-1]])
+    ends = np.r_[starts[1:], len(fid)]
+    return {k: body.iloc[a:b].reset_index(drop=True)
+            for k, a, b in zip(fid[starts].tolist(), starts.tolist(), ends.tolist())}
+
+
 def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
     """Run a stage on its inputs. Per-frame stages write each frame's zarr outputs into
     ``out_dir`` as soon as the frame is done; the other outputs are returned to be written."""
@@ -890,11 +906,10 @@ def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
     per_frame_inputs = {n for n, r in stage.inputs.items()
                         if (r.kind == "stage" and pipeline.stages[r.name].per_frame)
                         or (r.kind == "source" and r.name == "frame_poses")}
-    grouped = {}
+    grouped, empty = {}, {}
     for n in per_frame_inputs:
         v = whole[n]
-        grouped[n] = ({fid: g.drop(columns="frame_id").reset_index(drop=True) for fid, g in v.groupby("frame_id")}
-                      if isinstance(v, pd.DataFrame) else v)
+        grouped[n] = _rows_per_frame(v) if isinstance(v, pd.DataFrame) else v
     streamed = {o: output_path(out_dir, o, fmt) for o, fmt in stage.outputs.items() if fmt == "zarr"}
     for path in streamed.values():
         write_zarr(path, ArrayTree())        # the group exists even when no frame gives arrays
@@ -913,9 +928,12 @@ def _compute_stage(ctx: Context, task: Task, out_dir: Path | None = None):
                     kwargs[iname] = v.frame(fid)
                 elif isinstance(v, ArrayTree):      # (an ArrayTree is a dict too: test it first)
                     kwargs[iname] = v.subtree(f"frame_{fid}")
-                else:
-                    empty = whole[iname].drop(columns="frame_id").iloc[0:0]
-                    kwargs[iname] = v.get(fid, empty)
+                elif fid in v:
+                    kwargs[iname] = v[fid]
+                else:       # a frame without rows: the table's columns, no rows (a new object per frame)
+                    if iname not in empty:
+                        empty[iname] = whole[iname].drop(columns="frame_id").iloc[0:0]
+                    kwargs[iname] = empty[iname].iloc[0:0]
             else:
                 kwargs[iname] = whole[iname]
         else:

@@ -127,7 +127,7 @@ from lampflow.artifacts import ArrayTree
 from lampflow.templatedb import camera_dir_O, nearest_views, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_row
 
-from .tensors import kept_hypotheses, project_template, roi_tensors
+from .tensors import kept_hypotheses, project_template, roi_tensors, stored_dt3
 
 DEFAULT_PARAMS: dict[str, Any] = {
     "view_neighbours": 4,
@@ -363,7 +363,7 @@ def roi_dt3(tensors: ArrayTree, roi_id: int) -> chamfer.DistanceTensors:
     (:func:`fdcm_costs` integrates it when a search needs it), no smoothed DT3. An artifact that
     holds ``idt3`` or a float32 ``dt3`` goes through :func:`lampflow.stages.tensors.roi_tensors`."""
     g = f"roi_{int(roi_id)}"
-    stored = np.asarray(tensors[f"{g}/dt3"])
+    stored = stored_dt3(tensors, roi_id)  # stored, or rebuilt from the DT windows (store_dt3: windows)
     if f"{g}/idt3" in tensors or stored.dtype != np.float16:
         return roi_tensors(tensors, roi_id, smooth=False, dt3=False)
     a = tensors.attrs.get(g, {})

@@ -56,11 +56,14 @@ n_segments      int    LSD segments found in the ROI
 edge_ms …       float  sub-step times (ms): edge, dist, rec, integ, smth, total — Table 3;
                        ``integ_ms`` is 0 (IDT3 is integrated by the reader, below),
                        ``rec_ms`` includes the smoothing and conversion for storage (one
-                       fused pass, :func:`lampflow.chamfer.stored_tensors`), ``smth_ms`` 0
+                       fused pass, :func:`lampflow.chamfer.stored_tensors`), ``smth_ms`` 0;
+                       with ``store_dt3: windows`` the recursion runs in the readers
+                       (:func:`roi_array`), and ``rec_ms`` is the windows' packing only
 bytes_*         int    bytes of dt3, idt3, dt3_smooth as float32 tensors in memory — Table 4
 =============== ====== ====================================================================
 
-``tensors`` (zarr ArrayTree): ``roi_{i}/dt3`` (N,h,w) **float16** px (DT3 ≤ ``truncate_px``
+``tensors`` (zarr ArrayTree), by ``store_dt3``: ``windows`` (the default, below) or ``float16``:
+``roi_{i}/dt3`` (N,h,w) **float16** px (DT3 ≤ ``truncate_px``
 = 30: float16 keeps it within 2^-11 relative, ≤ 0.008 px at 16–30 px, ≤ 0.0005 px below
 1 px); by ``store_smooth``: ``residual`` (default) ``roi_{i}/dt3_res`` (N,h,w) int16 — the
 float32 DT3's bits minus those of its float16 (|·| ≤ 4096; int32 in the rare case one does
@@ -95,6 +98,17 @@ the same chosen model, view, shift and depth for every blob. Refinement (D2CO) i
 sensitive to any change of its tensor (±1e-5 px of noise moved non-converged poses by
 up to 6 cm on the demo frames), which is why its smoothed DT3 stays exact float32 by
 default (stored as the residual, read through :func:`roi_array`).
+``store_dt3: windows`` (the default) stores no tensor: ``roi_{i}/dt_windows`` (G·) float32 — the
+per-bin distance transforms of the ROI's edges over their windows (each bin's edge box grown by
+``truncate_px``, :func:`lampflow.chamfer.edge_windows`; ~6 % of N·h·w on lab frames), each value
+min(DT, ``truncate_px``), row-major, window after window — and ``roi_{i}/dt_windows_meta`` (G,5)
+int32 (bin, x0, y0, x1, y1 of each window, ROI px). Readers get DT3 through :func:`roi_array` /
+:func:`stored_dt3`, which run the truncation, orientation recursion and conversion on them
+(:func:`lampflow.chamfer.dt3_from_windows`: the kernel the other layouts are computed with, so the
+same bits: the float16 ``dt3`` of ``store_dt3: float16`` for the selection, the float32 smoothed
+DT3 of ``store_smooth: float32`` for refinement); ``store_smooth`` does not apply. Why: the DT3
+has ~17× the windows' elements, and decoding it costs about what the recursion costs to rebuild
+it, while compressing it costs more than both. Measured: the store_dt3 comment in pipeline.yaml.
 attrs ``roi_{i}``: ``box`` [x0,y0,x1,y1],
 ``origin`` [x0,y0], ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``; root attrs:
 ``n_bins``, ``truncate_px``, ``penalty_px_per_bin``, ``dt_mask``, ``orientation`` (the convention,
@@ -126,6 +140,7 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "merge_rois": "auto",
     "parallel_rois": 2,
     "store_smooth": "residual",  # refinement's dt3_smooth rebuilt exactly by roi_array: module docstring
+    "store_dt3": "windows",      # the per-bin DT windows, DT3 rebuilt by the readers: module docstring
 }
 
 ROI_COLUMNS = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments",
@@ -140,6 +155,8 @@ STORE_DTYPE = np.float16  # what chamfer.float16_tensors writes
 
 #: values of ``store_smooth`` (module docstring)
 STORE_SMOOTH = ("float32", "float16", "residual")
+#: values of ``store_dt3`` (module docstring)
+STORE_DT3 = ("float16", "windows")
 
 ORIENTATION = ("index i = floor(theta*N/pi) of the edge DIRECTION angle theta in [0, pi), "
                "image frame (x right, y down); normals: theta = phi - pi/2")
@@ -342,6 +359,11 @@ def build_roi_tensors(frame: np.ndarray, boxes: list[tuple], params: dict,
     sd = str((params or {}).get("store_smooth", DEFAULT_PARAMS["store_smooth"]))
     if sd not in STORE_SMOOTH:
         raise ValueError(f"store_smooth must be one of {STORE_SMOOTH}, not {sd!r}")
+    s3 = str((params or {}).get("store_dt3", DEFAULT_PARAMS["store_dt3"]))
+    if s3 not in STORE_DT3:
+        raise ValueError(f"store_dt3 must be one of {STORE_DT3}, not {s3!r}")
+    if s3 == "windows":   # no tensor stored: the per-bin DT windows (module docstring)
+        sd = "windows"
     one = ((lambda b: _stored_tensors(frame, b, opts, sd)) if stored
            else (lambda b: chamfer.build_tensors(frame, b, **opts)))
     if workers <= 1 or len(boxes) <= 1:
@@ -364,7 +386,8 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
         ``dt_mask``, ``min_segment_px`` (px), ``roi_margin_px`` (px),
         ``view_neighbours`` (views), ``merge_rois`` (auto|never|always),
         ``parallel_rois`` (threads), ``store_smooth`` (residual|float32|float16: how refinement's
-        smoothed DT3 is stored).
+        smoothed DT3 is stored), ``store_dt3`` (windows|float16: the per-bin DT windows instead of
+        any tensor, or the float16 DT3 and ``store_smooth``).
 
     Returns
     -------
@@ -385,7 +408,11 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
     cols: dict[str, list] = {c: [] for c in ROI_COLUMNS}
     for i, (roi, T) in enumerate(zip(rois, results)):
         g = f"roi_{i}"
-        tree[f"{g}/dt3"] = T.dt3            # float16 (STORE_DTYPE)
+        if T.dt_windows is not None:      # store_dt3: windows — roi_array / stored_dt3 derive DT3
+            tree[f"{g}/dt_windows"] = T.dt_windows
+            tree[f"{g}/dt_windows_meta"] = T.dt_windows_meta
+        else:
+            tree[f"{g}/dt3"] = T.dt3        # float16 (STORE_DTYPE)
         if T.dt3_smooth is not None:
             tree[f"{g}/dt3_smooth"] = T.dt3_smooth
         if T.dt3_res is not None:         # store_smooth: residual — roi_array derives dt3_smooth
@@ -396,7 +423,7 @@ def compute_tensors(frame: np.ndarray, camera, candidates: pd.DataFrame, templat
                                      "penalty_px_per_bin": T.penalty_px_per_bin})
         x0, y0, x1, y1 = T.box
         tm = T.timings_ms
-        nb = int(T.dt3.size) * 4  # float32 in memory (Table 4)
+        nb = int(np.prod(T._shape())) * 4  # float32 in memory (Table 4)
         for c, v in (("roi_id", i), ("x0", x0), ("y0", y0), ("x1", x1), ("y1", y1),
                      ("blob_ids", json.dumps(roi["blob_ids"])), ("hyp_ids", json.dumps(roi["hyp_ids"])),
                      ("n_segments", int(len(T.segments))),
@@ -421,7 +448,7 @@ def roi_tensors(tensors: ArrayTree, roi_id: int, smooth: bool = True, dt3: bool 
     """
     g = f"roi_{int(roi_id)}"
     a = tensors.attrs.get(g, {})
-    stored = np.asarray(tensors[f"{g}/dt3"])
+    stored = stored_dt3(tensors, roi_id)
     idt3 = (np.asarray(tensors[f"{g}/idt3"], np.float32) if f"{g}/idt3" in tensors
             else chamfer.integral_images(stored))
     return chamfer.DistanceTensors(
@@ -439,19 +466,55 @@ def roi_array(tensors: ArrayTree, name: str) -> np.ndarray | None:
     ``store_smooth: residual`` is rebuilt from ``dt3`` and ``dt3_res``
     (:func:`lampflow.chamfer.smooth_from_residual`: the same bits that ``store_smooth: float32``
     stores); a stored array comes back as stored, as float32 (``dt3``: its float16 values).
-    The reader for refinement (stages/refinement.py ``_roi_tensor``)."""
+    The reader for refinement (stages/refinement.py ``_roi_tensor``). An artifact stored with
+    ``store_dt3: windows`` gives ``roi_{i}/dt3_smooth`` (float32: the bits ``store_smooth:
+    float32`` stores) and ``roi_{i}/dt3`` (its float16 values as float32) from its windows
+    (:func:`lampflow.chamfer.dt3_from_windows`)."""
     if name in tensors:
         return np.asarray(tensors[name], np.float32)
     if name.endswith("/dt3_smooth"):
         base = name[:-len("_smooth")]
         if base in tensors and base + "_res" in tensors:
             return chamfer.smooth_from_residual(np.asarray(tensors[base]), np.asarray(tensors[base + "_res"]))
+        if _has_windows(tensors, base[:-len("/dt3")]):
+            return _from_windows(tensors, base[:-len("/dt3")], "smooth")
+    if name.endswith("/dt3") and _has_windows(tensors, name[:-len("/dt3")]):
+        return np.asarray(_from_windows(tensors, name[:-len("/dt3")], "float16"), np.float32)
     return None
 
 
+def stored_dt3(tensors: ArrayTree, roi_id: int) -> np.ndarray:
+    """DT3 of ``roi_{roi_id}`` as stored (float16; float32 in old artifacts): the stored
+    ``dt3``, or the float16 DT3 rebuilt from the windows of ``store_dt3: windows`` (the same
+    bits). The selection's reader (stages/selection.py ``roi_dt3``)."""
+    g = f"roi_{int(roi_id)}"
+    if f"{g}/dt3" in tensors or not _has_windows(tensors, g):
+        return np.asarray(tensors[f"{g}/dt3"])
+    return _from_windows(tensors, g, "float16")
+
+
+def _has_windows(tensors: ArrayTree, g: str) -> bool:
+    return f"{g}/dt_windows" in tensors and f"{g}/dt_windows_meta" in tensors
+
+
+def _from_windows(tensors: ArrayTree, g: str, out: str) -> np.ndarray:
+    """DT3 (``out="float16"``) or the float32 smoothed DT3 (``"smooth"``) of group ``g``, from
+    its stored windows and attrs (shape: ``n_bins`` × the box)."""
+    a = tensors.attrs.get(g, {})
+    x0, y0, x1, y1 = (int(v) for v in a["box"])
+    return chamfer.dt3_from_windows(np.asarray(tensors[f"{g}/dt_windows"]),
+                                    np.asarray(tensors[f"{g}/dt_windows_meta"]),
+                                    (int(a["n_bins"]), y1 - y0, x1 - x0), float(a["truncate_px"]),
+                                    float(a["penalty_px_per_bin"]), out)
+
+
 def has_roi_array(tensors: ArrayTree, name: str) -> bool:
-    """Whether :func:`roi_array` gives ``name`` (stored, or derivable from the residual)."""
+    """Whether :func:`roi_array` gives ``name`` (stored, or derivable from the residual or the windows)."""
     if name in tensors:
         return True
     base = name[:-len("_smooth")] if name.endswith("/dt3_smooth") else None
-    return base is not None and base in tensors and base + "_res" in tensors
+    if base is not None and base in tensors and base + "_res" in tensors:
+        return True
+    g = (name[:-len("/dt3_smooth")] if name.endswith("/dt3_smooth")
+         else name[:-len("/dt3")] if name.endswith("/dt3") else None)
+    return g is not None and _has_windows(tensors, g)

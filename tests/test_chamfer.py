@@ -398,6 +398,44 @@ def test_stored_tensors_are_build_tensors_bits(penalty):
             ch.dt3_from_residual(S.dt3, S.dt3_res[:, :-1])
 
 
+@pytest.mark.parametrize("penalty,mask", [(0.5, "precise"), (1e-6, "precise"), (0.314, 5)])
+def test_dt3_from_windows_gives_the_stored_tensors_bits(penalty, mask):
+    """store="windows" keeps only the per-bin DT windows; dt3_from_windows rebuilds from them the
+    float16 DT3 and the float32 smoothed DT3 of build_tensors bit for bit (the same kernel), for
+    an ROI and the whole frame, a non-dyadic penalty, the 5x5 mask, and float16 subnormals (1e-6)."""
+    img = _rect_image()
+    rng = np.random.default_rng(3)
+    img = np.clip(img.astype(float) + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+    bits = lambda a: a.view(np.uint32 if a.dtype == np.float32 else np.uint16).tobytes()  # noqa: E731
+    for box in [(10, 5, 97, 71), None]:
+        ref = ch.build_tensors(img, box, penalty_px_per_bin=penalty, dt_mask=mask)
+        W = ch.stored_tensors(img, box, penalty_px_per_bin=penalty, dt_mask=mask, store="windows")
+        assert W.dt3 is None and W.dt3_smooth is None and W.dt3_res is None and W.idt3 is None
+        assert W.box == ref.box and W.windows_shape == ref.dt3.shape and W.n_bins == 60
+        np.testing.assert_array_equal(W.segments, ref.segments)
+        m = W.dt_windows_meta
+        assert W.dt_windows.dtype == np.float32 and m.dtype == np.int32 and len(m) > 0
+        assert W.dt_windows.size == ((m[:, 3] - m[:, 1]) * (m[:, 4] - m[:, 2])).sum() < 0.6 * ref.dt3.size
+        assert W.dt_windows.max() <= 30.0
+        args = (W.dt_windows, m, W.windows_shape, 30.0, penalty)
+        d16 = ch.dt3_from_windows(*args, out="float16")
+        assert d16.dtype == np.float16 and bits(d16) == bits(ref.dt3.astype(np.float16))
+        s = ch.dt3_from_windows(*args, out="smooth")
+        assert s.dtype == np.float32 and bits(s) == bits(ref.dt3_smooth)
+    with pytest.raises(ValueError):
+        ch.dt3_from_windows(W.dt_windows[:-1], *args[1:])
+    bad = m.copy()
+    bad[0, [1, 2, 3, 4]] = bad[0, [3, 4, 1, 2]]     # x1 < x0 and y1 < y0: the same element count
+    with pytest.raises(ValueError):
+        ch.dt3_from_windows(W.dt_windows, bad, *args[2:])
+    bad = m.copy()
+    bad[0, 0] = 60                                   # a bin outside the tensor
+    with pytest.raises(ValueError):
+        ch.dt3_from_windows(W.dt_windows, bad, *args[2:])
+    with pytest.raises(ValueError):
+        ch.dt3_from_windows(*args, out="int8")
+
+
 @numba.njit
 def _fast_vs_exact(u):
     out = np.zeros(3, np.int64)  # compared, mismatching, outside the fast range

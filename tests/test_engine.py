@@ -572,3 +572,23 @@ def test_zarr_reader_falls_back_to_zarr_for_layouts_it_does_not_cover(tmp_path):
     assert np.array_equal(back["g/sharded"], data) and back.attrs[""] == {"k": 1}
     zarr.consolidate_metadata(tmp_path / "s.zarr")
     assert np.array_equal(read_zarr(tmp_path / "s.zarr", lazy=True)["g/sharded"], data)
+
+
+def test_rows_per_frame_is_the_groupby_split(tmp_path):
+    """A per-frame stage's input table split per frame by slices (rows in frame order) or by
+    groupby (any other order): the same keys, order, rows and dtypes as groupby + drop."""
+    import numpy as np
+
+    from lampflow.engine import _rows_per_frame
+
+    df = pd.DataFrame({"frame_id": np.array([2, 2, 5, 7, 7, 7], np.int64), "x": np.arange(6.0),
+                       "s": pd.Series(list("abcdef"), dtype="str"), "k": [True, False] * 3})
+    for v in (df, df.iloc[::-1], df.iloc[[2, 0, 1, 5, 3, 4]], df.iloc[0:0], df.iloc[2:3]):
+        got = _rows_per_frame(v)
+        ref = {k: g.drop(columns="frame_id").reset_index(drop=True) for k, g in v.groupby("frame_id")}
+        assert list(got) == list(ref) and [type(k) for k in got] == [type(k) for k in ref]
+        for k in ref:
+            pd.testing.assert_frame_equal(got[k], ref[k], check_exact=True)
+    got = _rows_per_frame(df)
+    got[7].loc[0, "x"] = -1.0                       # a stage changing its frame's rows: not the others'
+    assert df.x.tolist() == list(np.arange(6.0)) and _rows_per_frame(df)[7].x.tolist() == [3.0, 4.0, 5.0]

@@ -102,17 +102,28 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
     kept = set(cand.loc[cand.kept, "hyp_id"])
     served = {h for r in rois.itertuples() for h in json.loads(r.hyp_ids)}
     assert served == kept - {int(k) for k in tree.attrs[""]["dropped"]}
+    # the float16 layout (store_dt3: float16, store_smooth: residual) of the same frame
+    old = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_dt3": "float16"})["tensors"]
     for r in rois.itertuples():
         g = f"roi_{r.roi_id}"
         shape = (60, r.y1 - r.y0, r.x1 - r.x0)
-        assert tree[f"{g}/dt3"].shape == shape and f"{g}/idt3" not in tree  # IDT3: the reader integrates
-        # default store_smooth: residual — no dt3_smooth stored, an int16 residual instead
-        assert f"{g}/dt3_smooth" not in tree and tree[f"{g}/dt3_res"].shape == shape
-        assert tree[f"{g}/dt3"].dtype == np.float16 and tree[f"{g}/dt3_res"].dtype == np.int16
+        # default store_dt3: windows — no tensor stored, the per-bin DT windows instead
+        assert not any(f"{g}/{k}" in tree for k in ("dt3", "idt3", "dt3_smooth", "dt3_res"))
+        w, wm = tree[f"{g}/dt_windows"], tree[f"{g}/dt_windows_meta"]
+        assert w.dtype == np.float32 and wm.dtype == np.int32 and wm.shape[1] == 5
+        assert w.size == ((wm[:, 3] - wm[:, 1]) * (wm[:, 4] - wm[:, 2])).sum() < 0.5 * np.prod(shape)
+        assert 0 <= w.min() and w.max() <= 30.0 and (wm[:, 0] < 60).all()
+        assert tstage.has_roi_array(tree, f"{g}/dt3") and tstage.has_roi_array(tree, f"{g}/dt3_smooth")
+        dt3_16 = tstage.stored_dt3(tree, r.roi_id)      # the selection's read: the float16 layout's dt3
+        assert dt3_16.dtype == np.float16 and dt3_16.shape == shape
+        assert dt3_16.tobytes() == old[f"{g}/dt3"].tobytes()
+        assert tstage.roi_array(tree, f"{g}/dt3").tobytes() == tstage.roi_array(old, f"{g}/dt3").tobytes()
+        assert old[f"{g}/dt3"].dtype == np.float16 and old[f"{g}/dt3_res"].dtype == np.int16
+        assert f"{g}/dt3_smooth" not in old and old[f"{g}/dt3_res"].shape == shape and f"{g}/idt3" not in old
         assert tree.attrs[g]["box"] == [r.x0, r.y0, r.x1, r.y1]
-        assert r.bytes_dt3 == 4 * tree[f"{g}/dt3"].size and r.n_segments > 4  # float32 in memory (Table 4)
+        assert r.bytes_dt3 == 4 * dt3_16.size and r.n_segments > 4  # float32 in memory (Table 4)
         assert r.total_ms >= r.edge_ms + r.dist_ms + r.rec_ms + r.integ_ms + r.smth_ms - 1e-6
-        assert 0 <= tree[f"{g}/dt3"].min() and tree[f"{g}/dt3"].max() <= 30.0
+        assert 0 <= dt3_16.min() and dt3_16.max() <= 30.0
         seg = tree[f"{g}/segments"]  # the ROI's LSD segments, frame px, inside the box
         assert seg.shape == (r.n_segments, 4) and seg.dtype == np.float32
         assert (seg[:, 0::2] >= r.x0 - 1).all() and (seg[:, 0::2] <= r.x1).all()
@@ -122,14 +133,15 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
         # stored = float16 of the float32 tensors build_tensors computes; the reader gets
         # float32 back and an IDT3 integrated from the stored DT3
         ref = chamfer.build_tensors(img, (r.x0, r.y0, r.x1, r.y1), **tstage.tensor_options({}))
-        np.testing.assert_array_equal(tree[f"{g}/dt3"], ref.dt3.astype(np.float16))
-        # refinement's input, rebuilt from the residual: the float32 values bit for bit
-        assert tstage.has_roi_array(tree, f"{g}/dt3_smooth")
-        smooth = tstage.roi_array(tree, f"{g}/dt3_smooth")
-        assert smooth.dtype == np.float32 and smooth.view(np.uint32).tobytes() == ref.dt3_smooth.view(np.uint32).tobytes()
-        dt3 = chamfer.dt3_from_residual(tree[f"{g}/dt3"], tree[f"{g}/dt3_res"])
+        np.testing.assert_array_equal(dt3_16, ref.dt3.astype(np.float16))
+        # refinement's input, rebuilt from the windows and from the residual: the float32 values bit for bit
+        for t in (tree, old):
+            assert tstage.has_roi_array(t, f"{g}/dt3_smooth")
+            smooth = tstage.roi_array(t, f"{g}/dt3_smooth")
+            assert smooth.dtype == np.float32 and smooth.view(np.uint32).tobytes() == ref.dt3_smooth.view(np.uint32).tobytes()
+        dt3 = chamfer.dt3_from_residual(old[f"{g}/dt3"], old[f"{g}/dt3_res"])
         assert dt3.view(np.uint32).tobytes() == ref.dt3.view(np.uint32).tobytes()
-        assert np.abs(tree[f"{g}/dt3_res"]).max() <= 4096 and (tree[f"{g}/dt3_res"] != 0).any()
+        assert np.abs(old[f"{g}/dt3_res"]).max() <= 4096 and (old[f"{g}/dt3_res"] != 0).any()
         assert back.dt3.dtype == back.idt3.dtype == back.dt3_smooth.dtype == np.float32
         np.testing.assert_array_equal(back.idt3, chamfer.integral_images(back.dt3))
         assert np.abs(back.dt3 - ref.dt3).max() <= 30.0 * 2.0 ** -11  # float16: half an ulp at 16-32 px
@@ -142,26 +154,33 @@ def test_rois_cover_each_lamp_and_are_small(catalogue, templates, two_lamp_frame
 
 def test_smoothed_tensor_can_be_stored_float32_or_float16(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
-    r = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})["tensors"]
-    a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float32"})["tensors"]
-    b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float16"})["tensors"]
+    f16 = {"parallel_rois": 1, "store_dt3": "float16"}
+    r = tstage.compute_tensors(img, CAMERA, cand, templates, f16)["tensors"]
+    a = tstage.compute_tensors(img, CAMERA, cand, templates, {**f16, "store_smooth": "float32"})["tensors"]
+    b = tstage.compute_tensors(img, CAMERA, cand, templates, {**f16, "store_smooth": "float16"})["tensors"]
+    w = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": "float32"})["tensors"]
+    assert not any(k.endswith(("dt3", "dt3_smooth", "dt3_res")) for k in w)   # store_smooth does not apply to windows
     assert sorted(a) == sorted(b) == sorted(k.replace("dt3_res", "dt3_smooth") for k in r)
     for k in a:
         if k.endswith("dt3_smooth"):
             assert a[k].dtype == np.float32 and b[k].dtype == np.float16
             np.testing.assert_array_equal(b[k], a[k].astype(np.float16))
-            # the residual layout gives refinement the float32 layout's array, bit for bit
+            # the residual and windows layouts give refinement the float32 layout's array, bit for bit
             assert tstage.roi_array(r, k).tobytes() == tstage.roi_array(a, k).tobytes() == a[k].tobytes()
+            assert tstage.roi_array(w, k).tobytes() == a[k].tobytes()
         else:
             np.testing.assert_array_equal(a[k], b[k])
             np.testing.assert_array_equal(a[k], r[k])
     with pytest.raises(ValueError):
         tstage.compute_tensors(img, CAMERA, cand, templates, {"store_smooth": "int8"})
+    with pytest.raises(ValueError):
+        tstage.compute_tensors(img, CAMERA, cand, templates, {"store_dt3": "float32"})
 
 
 def test_refinement_gives_the_same_detections_from_either_layout(catalogue, templates, two_lamp_frame):
-    """refinement reads dt3_smooth through tensors.roi_array: stored (float32) or rebuilt
-    from the residual, the detections are identical."""
+    """selection reads DT3 through tensors.stored_dt3 and refinement dt3_smooth through
+    tensors.roi_array: stored (float16 / float32), rebuilt from the residual or from the DT
+    windows, the selection and the detections are identical."""
     import yaml
 
     from lampflow.stages.refinement import refine_detections
@@ -169,23 +188,27 @@ def test_refinement_gives_the_same_detections_from_either_layout(catalogue, temp
 
     stages = yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"]
     img, cand, _ = two_lamp_frame
-    dets = []
-    for sd in ("residual", "float32"):
-        out = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, "store_smooth": sd})
+    dets, sels = [], []
+    for layout in ({"store_dt3": "float16", "store_smooth": "residual"}, {"store_dt3": "float16", "store_smooth": "float32"},
+                   {"store_dt3": "windows"}):
+        out = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1, **layout})
         sel = select_models(CAMERA, cand, templates, out["rois"], out["tensors"],
                             stages["selection"]["params"])["selection"]
         d = refine_detections(img, CAMERA, sel, out["tensors"], out["rois"], templates, catalogue,
                               params=stages["refinement"]["params"])["detections"]
         dets.append(d)
-    assert len(dets[0]) >= 1
-    pd.testing.assert_frame_equal(dets[0], dets[1])
+        sels.append(sel)
+    assert len(dets[0]) >= 1 and len(sels[0]) >= 2
+    for i in (1, 2):
+        pd.testing.assert_frame_equal(sels[0], sels[i], check_exact=True)
+        pd.testing.assert_frame_equal(dets[0], dets[i], check_exact=True)
 
 
 def test_parallel_rois_give_identical_tensors(catalogue, templates, two_lamp_frame):
     img, cand, _ = two_lamp_frame
     a = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 1})
     b = tstage.compute_tensors(img, CAMERA, cand, templates, {"parallel_rois": 2})
-    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6  # 2 ROIs × (dt3, dt3_res, segments)
+    assert sorted(a["tensors"]) == sorted(b["tensors"]) and len(a["tensors"]) == 6  # 2 ROIs × (dt_windows, dt_windows_meta, segments)
     for k in a["tensors"]:
         np.testing.assert_array_equal(a["tensors"][k], b["tensors"][k])
     cols = ["roi_id", "x0", "y0", "x1", "y1", "blob_ids", "hyp_ids", "n_segments"]
