@@ -203,6 +203,14 @@ stages:
       border_min_inside_frac: 0.3   # ... that start only when >= this of its emitter area is then in the image (0.48 for lab frame 86's lamp, 51 % in view; 0.05 demo frames 26-27), else the area-ratio start
       identify_in_image: true   # identification phi over a model's in-image points (phi scores off-image points offimage_score; acceptance keeps phi): lab frame 81 from the GT pose model_1 0.749 -> 0.874
       identify_in_image_min: 0.4    # ... for a model with at least this fraction of its points in the image
+      identify_level_sigma_deg: 0.2 # deg; >0: a larger-emitter rival within identify_level_ratio of the winner whose pose is nearer level by identify_level_tilt_margin_deg is compared with it refined level at this
+                                # sigma (stages/refinement.py identify_level: a shorter model traces a far grazing lamp by tilting 5-10 deg); 0 = off. /tmp/s7b/h/run.py, ids <= 10 m / >= 10 deg, off -> on:
+                                # lab s303 600 frames (every 5th) 521/532 -> 528/532, all accepted on a lamp 566 -> 586/607; lab s303 120 fr 338/340 -> 339/340 (81 L003, cut by the border);
+                                # lab s404 243/244, demo 278/278: no detection changed; poses of unchanged ids bit-identical
+      identify_level_ratio: 0.7     # ... rivals with an identification score >= this x the winner's
+      identify_level_tilt_margin_deg: 0.5   # ... whose D2CO pose is at least this nearer level (world tilt) than the winner's. 0: the same on all four surveys; 1.5: 600 fr 527/532, lab 338/340
+      identify_level_larger_only: true  # ... and whose emitter is larger. false (margin 1.5): 600 fr 526/531, lab 120 fr 338/340 -> 337/339 (119 L025, a lamp tilted 2 deg, -> model_2); every model_1 -> model_2 switch in those runs was wrong
+      identify_level_iterations: 30 # ... iterations of those level fits
       prune_after_iterations: 0 # >0: all models get this many iterations, only the best prune_keep the rest. Demo, 150 frames, 296 eligible sightings (compiled LM): 0/10/20/30 -> 248/242/244/242 correct ids at 1/0.89/0.76/0.82x CPU per frame: not adopted
       prune_keep: 2
       identify_by: phi_f        # the blob's model maximises phi * coverage F (phi | f | phi_f | phi_r)
@@ -233,6 +241,10 @@ stages:
       polish_max_phi_loss: 0.0  # the polished pose is kept only when its phi is not lower than this below D2CO's (1.0 = always: lab lost 1 correct id)
       polish_shoulder: true     # emitter-outline points use the saturation shoulder of the image profile, not LSD's glare edge (d2co.saturation_shoulder)
       polish_shoulder_drop: 6.0 # grey levels below the plateau that mark the shoulder (3, 12: worse)
+      polish_shoulder_offset_sigma_px: 0.0  # px; >0: the polish fits one outward offset of the shoulder targets with the pose (prior sigma this; lampflow.d2co.polish_pose): the shoulder sits a lamp-dependent
+                                # -0.44 .. +0.43 px off the outline at GT poses (emitter brightness at its rim; lab s303 f600 /tmp/s8b/h/shoulder.py), read as a per-lamp depth bias. 0.5 vs 0 (/tmp/s7b/h/run.py, ids unchanged everywhere):
+                                # lab s303 f600 (STEP 5) pose <=5 m 5.13 -> 4.06 cm, 1.37 -> 1.45 deg; lab s404 6.04 -> 5.93 cm, 1.65 -> 1.57; but lab s303 f120 3.11 -> 3.70 cm, 1.22 -> 1.36; demo 3.35 -> 3.43 cm, 0.91 both
+                                # (the housing segments, then alone in setting the scale, have their own bias); 0.15: f600 4.37 cm / 1.39, f120 3.41 / 1.23: off
       polish_glare_level: 240.0 # segments whose brighter side (1.5 px off) is >= this are glare edges, not matched; 0: off
       polish_lsd_offset_px: 0.125   # added to LSD coordinates (OpenCV LSD at scale 0.8: -0.125 px, lampflow/chamfer.py)
       tilt_sigma_deg: 0.5       # deg, sigma of the level-mounting prior in D2CO (lamp z axis vs world up, via the frame pose; 0 = off; no pose: off)

@@ -60,7 +60,9 @@ from .camera import Camera
 #: Optional fast paths :func:`refine_pose` uses when present: a ``view_of(T_C_O)`` method
 #: (the view id alone), and ``accepts_max_points = True`` when the callable takes a keyword
 #: ``max_points`` and then returns the :func:`subsample` of its points itself (so it need
-#: not copy the ~10⁴ points of a view for the 300 used).
+#: not copy the ~10⁴ points of a view for the 300 used), and a ``round_points(T_C_O,
+#: max_points, step_m)`` method returning ``(view_id, P, D, P + step_m·D)`` (C-contiguous
+#: float64, what the compiled optimizer's round needs; :func:`gather_round`).
 PointSource = Callable[[np.ndarray], tuple[int, np.ndarray, np.ndarray]]
 
 
@@ -296,6 +298,29 @@ def _project(X, Y, Z, cam):
     return (fx * xd + cam[2], fy * yd + cam[3],
             du_dx * iz, du_dy * iz, -(du_dx * x + du_dy * y) * iz,
             dv_dx * iz, dv_dy * iz, -(dv_dx * x + dv_dy * y) * iz)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _project_uv(X, Y, Z, cam):
+    """(u, v) of :func:`_project` alone — the same operations, without the derivatives
+    (for the scoring kernel, which does not use them)."""
+    fx, fy = cam[0], cam[1]
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
+    s1, s2, s3, s4 = cam[12], cam[13], cam[14], cam[15]
+    iz = 1.0 / Z if Z != 0.0 else 1.0  # as OpenCV
+    x = X * iz
+    y = Y * iz
+    r2 = x * x + y * y
+    a = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if k4 == 0.0 and k5 == 0.0 and k6 == 0.0:
+        rad = a
+    else:
+        b = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        ib = 1.0 / b if b != 0.0 else 1.0
+        rad = a * ib
+    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)
+    return fx * xd + cam[2], fy * yd + cam[3]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -661,8 +686,8 @@ def _max_motion_px(R0, t0, R1, t1, P, cam):
     for i in range(P.shape[0]):
         X0, X1, X2 = _rotate_row(R0, P, i)
         Y0, Y1, Y2 = _rotate_row(R1, P, i)
-        u0, v0 = _project(X0 + t0[0], X1 + t0[1], X2 + t0[2], cam)[:2]
-        u1, v1 = _project(Y0 + t1[0], Y1 + t1[1], Y2 + t1[2], cam)[:2]
+        u0, v0 = _project_uv(X0 + t0[0], X1 + t0[1], X2 + t0[2], cam)
+        u1, v1 = _project_uv(Y0 + t1[0], Y1 + t1[1], Y2 + t1[2], cam)
         m = max(m, math.sqrt((u1 - u0) ** 2 + (v1 - v0) ** 2))
     return m
 
@@ -681,6 +706,44 @@ def _project_compiled(camera: Camera, R: np.ndarray, t: np.ndarray, P: np.ndarra
     _project_edges_kernel(np.ascontiguousarray(R, np.float64), np.asarray(t, np.float64).reshape(3),
                           P, Pd, camera_vector(camera), uv, th, J_uv, J_th, bool(jacobian))
     return uv, th, (J_uv if jacobian else None), (J_th if jacobian else None)
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_round(pts, dirs, idx, step_m, max_points):
+    # (P, D, P + step_m·D) of the points pts[idx] (all of them when idx has a negative
+    # first entry), with max_points > 0 their subsample (np.linspace(0, n − 1, k).round():
+    # i·step, the last n − 1, half to even): refine_pose's gathers, subsample and
+    # P + step·D (float64 multiply, then add, as numpy) in one pass
+    n = pts.shape[0] if (idx.shape[0] > 0 and idx[0] < 0) else idx.shape[0]
+    k = n if (max_points <= 0 or n <= max_points) else max_points
+    P = np.empty((k, 3))
+    D = np.empty((k, 3))
+    Pd = np.empty((k, 3))
+    step = (n - 1) / (k - 1) if k > 1 else 0.0
+    for i in range(k):
+        j = i
+        if k < n:  # (np.linspace of one point is its start)
+            j = int(np.rint(i * step)) if (i < k - 1 or k == 1) else n - 1
+        if not (idx.shape[0] > 0 and idx[0] < 0):
+            j = idx[j]
+        for a in range(3):
+            P[i, a] = pts[j, a]
+            D[i, a] = dirs[j, a]
+            Pd[i, a] = pts[j, a] + step_m * dirs[j, a]
+    return P, D, Pd
+
+
+_ALL = np.array([-1], np.int64)
+
+
+def gather_round(pts: np.ndarray, dirs: np.ndarray, idx: np.ndarray | None, step_m: float,
+                 max_points: int = 0):
+    """``(P, D, P + step_m·D)`` of ``pts[idx]``, ``dirs[idx]`` (all with ``idx`` None), with
+    ``max_points`` > 0 their :func:`subsample`: what :func:`refine_pose` builds for a compiled
+    round from a point source's output (the same values, one compiled pass)."""
+    return _gather_round(np.ascontiguousarray(pts, np.float64), np.ascontiguousarray(dirs, np.float64),
+                         _ALL if idx is None else np.ascontiguousarray(idx, np.int64), float(step_m),
+                         int(max_points))
 
 
 def subsample(n: int, max_points: int) -> np.ndarray:
@@ -805,25 +868,31 @@ def refine_pose(tensor: DistanceTensor, camera: Camera, T_init: np.ndarray,
     no_r, no_J = np.zeros(0), np.zeros((0, 6))
     last = None  # (P, D, r, J) at the end of the previous round
     evals = 0
+    # the round's points, their subsample and P + step·D in one compiled gather (issue 10)
+    round_points = getattr(point_source, "round_points", None) if compiled else None
     while total < max_iterations and not (0 < max_rounds <= rounds):
         rounds += 1
-        view_id, P, D = point_source(T, max_points=max_points) if presampled else point_source(T)
-        P, D = np.asarray(P, float), np.asarray(D, float)
-        if 0 < max_points < len(P):  # (else subsample is every point: no gather, no copy)
-            idx = subsample(len(P), max_points)
-            P, D = P[idx], D[idx]
+        if round_points is not None:
+            view_id, P, D, Pd = round_points(T, max_points, direction_step_m)
+        else:
+            view_id, P, D = point_source(T, max_points=max_points) if presampled else point_source(T)
+            P, D = np.asarray(P, float), np.asarray(D, float)
+            if 0 < max_points < len(P):  # (else subsample is every point: no gather, no copy)
+                idx = subsample(len(P), max_points)
+                P, D = P[idx], D[idx]
         n_pts = len(P)
         if n_pts == 0:
             break
         budget = int(min(reselect_every, max_iterations - total))
         if compiled:
-            Pd = np.ascontiguousarray(P + direction_step_m * D)
-            P = np.ascontiguousarray(P)
+            if round_points is None:
+                Pd = np.ascontiguousarray(P + direction_step_m * D)
+                P = np.ascontiguousarray(P)
             R0, t0 = np.ascontiguousarray(T[:3, :3]), T[:3, 3].copy()
             # the same points as the previous round (same view, same visible subset): its
             # final residuals and Jacobian are this round's first evaluation
-            same = (last is not None and last[0].shape == P.shape and np.array_equal(last[0], P)
-                    and np.array_equal(last[1], D))
+            same = (last is not None and last[0].shape == P.shape and last[1].shape == D.shape
+                    and bool((last[0] == P).all()) and bool((last[1] == D).all()))  # (np.array_equal's test)
             R, t, status, nfev, njev, c, r_end, J_end = _lm_round(
                 tensor.values, float(tensor.x0), float(tensor.y0), tensor.angle_offset,
                 float(tensor.outside_cost), R0, t0, P, Pd, cam, _LOSSES[loss], float(huber_delta),
@@ -1008,8 +1077,8 @@ def _project_score_kernel(R, t, P, D, idx, step_m, cam, mag, gx, gy, grad_thresh
         W0 = R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2
         W1 = R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2
         W2 = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2
-        u, v = _project(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)[:2]
-        ud, vd = _project(W0 + t[0], W1 + t[1], W2 + t[2], cam)[:2]
+        u, v = _project_uv(Y0 + t[0], Y1 + t[1], Y2 + t[2], cam)
+        ud, vd = _project_uv(W0 + t[0], W1 + t[1], W2 + t[2], cam)
         th = math.atan2(vd - v, ud - u)
         uv[j, 0] = u
         uv[j, 1] = v
@@ -1213,6 +1282,41 @@ def _raster(h, w, oy, ox, pv, pu, pb):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _coverage_points(uv, theta, H, W, B):
+    # (pv, pu, pb) of the points whose nearest pixel (np.rint: half to even) lies in the
+    # H×W image, in order, pb = min(int(mod(θ, π)·B/π), B − 1) — edge_coverage's numpy
+    # passes (rint, astype, mask, mod, three gathers: ~20 array operations per model) in
+    # one. np.mod's floats: fmod, plus π when negative (npy_divmod); a NaN angle gives
+    # astype's INT64_MIN. The in-image test is on the rounded floats (astype of an
+    # out-of-range value is INT64_MIN on x86: outside, as here).
+    n = uv.shape[0]
+    pv = np.empty(n, np.int64)
+    pu = np.empty(n, np.int64)
+    pb = np.empty(n, np.int64)
+    scale = B / math.pi
+    m = 0
+    for i in range(n):
+        ru = np.rint(uv[i, 0])
+        rv = np.rint(uv[i, 1])
+        if not (ru >= 0 and ru < W and rv >= 0 and rv < H):
+            continue
+        th = theta[i]
+        md = th if -math.pi < th < math.pi else np.fmod(th, math.pi)  # (fmod of |θ| < π is θ: atan2's range)
+        if md != 0.0:
+            if md < 0:
+                md += math.pi
+        else:
+            md = 0.0
+        x = md * scale
+        b = np.int64(-9223372036854775808) if x != x else np.int64(x)
+        pu[m] = np.int64(ru)
+        pv[m] = np.int64(rv)
+        pb[m] = min(b, B - 1)
+        m += 1
+    return pv[:m], pu[:m], pb[:m]
+
+
 def edge_coverage(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region: np.ndarray,
                   radius_px: float = 2.0, region_pixels: np.ndarray | None = None) -> Coverage:
     """Coverage of projected model points ``uv`` (N,2) px with directions ``theta_dir`` (rad)
@@ -1226,17 +1330,14 @@ def edge_coverage(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region:
     per-bin distance transforms, the definition the tests check this against)."""
     H, W = edges.bins.shape
     B = edges.n_bins
-    uv = np.asarray(uv, float).reshape(-1, 2)
+    uv = np.ascontiguousarray(uv, np.float64).reshape(-1, 2)
     if len(uv) == 0:
         return Coverage(0.0, 0.0, 0.0, 0)
-    pu = np.rint(uv[:, 0]).astype(np.int64)
-    pv = np.rint(uv[:, 1]).astype(np.int64)
-    inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
-    if not inside.any():
+    th = np.ascontiguousarray(np.broadcast_to(np.asarray(theta_dir, np.float64), (len(uv),)))
+    pv, pu, pb = _coverage_points(uv, th, H, W, B)  # the in-image points' pixels and bins, in order
+    if not len(pv):
         return Coverage(0.0, 0.0, 0.0, 0)
-    pb = np.minimum((np.mod(np.asarray(theta_dir, float), np.pi) * (B / np.pi)).astype(np.int64), B - 1)
-    pu, pv, pb = pu[inside], pv[inside], pb[inside]
-    prec = float(np.mean(_bins_near(edges.bins, 0, 0, pv, pu, pb, B, float(radius_px))))
+    prec = float(np.count_nonzero(_bins_near(edges.bins, 0, 0, pv, pu, pb, B, float(radius_px)))) / len(pv)
     rp = region_edge_pixels(edges, region) if region_pixels is None else region_pixels
     if len(rp) == 0:
         rec = 1.0
@@ -1245,9 +1346,9 @@ def edge_coverage(edges: EdgeMap, uv: np.ndarray, theta_dir: np.ndarray, region:
         y0, x0 = max(0, int(rp[:, 0].min()) - m), max(0, int(rp[:, 1].min()) - m)
         y1, x1 = min(H, int(rp[:, 0].max()) + m + 1), min(W, int(rp[:, 1].max()) + m + 1)
         model = _raster(y1 - y0, x1 - x0, y0, x0, pv, pu, pb)
-        rec = float(np.mean(_bins_near(model, y0, x0, np.ascontiguousarray(rp[:, 0]),
-                                       np.ascontiguousarray(rp[:, 1]), np.ascontiguousarray(rp[:, 2]),
-                                       B, float(radius_px))))
+        rec = float(np.count_nonzero(_bins_near(model, y0, x0, np.ascontiguousarray(rp[:, 0]),
+                                                np.ascontiguousarray(rp[:, 1]), np.ascontiguousarray(rp[:, 2]),
+                                                B, float(radius_px)))) / len(rp)
     f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
     return Coverage(prec, rec, f, int(len(rp)))
 
@@ -1508,6 +1609,97 @@ def _polish_round(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, prior,
     return R, t, it, cost, acc
 
 
+@numba.njit(cache=True, nogil=True)
+def _polish_round_offset(R, t, P, w, cam, A, N, idx, delta, max_iter, min_depth, G, nseg, b0, b_weight):
+    """:func:`_polish_round` (no anchor prior) with a 7th unknown ``b`` (px): one outward
+    offset common to the shoulder targets (association index ≥ ``nseg``; their normals point
+    outwards), residual n·(uv − a) + b there. Where the lit region's edge leaves saturation
+    relative to the emitter's outline depends on the emitter's brightness at its rim (the
+    synth: intensity, dirt, the tube pattern), so the shoulder lies a lamp-dependent
+    ±0.4 px off it (lab s303 f600 at ground-truth poses, /tmp/s8b/h/shoulder.py): with ``b``
+    free, that offset no longer reads as a scale, i.e. a depth error. ``b_weight`` (1/σ²,
+    px⁻²) is the pull of b towards 0 (a residual √b_weight·b). Returns (R, t, it, cost, b)."""
+    n = P.shape[0]
+    r = np.empty(n)
+    J = np.empty((n, 6))
+    rn = np.empty(n)
+    Jn = np.empty((n, 6))
+    H = np.empty((7, 7))
+    g = np.empty(7)
+    g6 = np.empty(6)
+    H6 = np.empty((6, 6))
+    no_A = np.empty((0, 0))
+    b = b0
+    _line_residuals(R, t, P, w, cam, A, N, idx, r, J)
+    for i in range(n):
+        if idx[i] >= nseg:
+            r[i] += w[i] * b
+    cost = _huber_cost(r, delta) + b_weight * b * b + _tilt_terms(G, R, no_A, g6, 1.0)
+    lam = 1e-3
+    it = 0
+    small = False
+    while it < max_iter:
+        it += 1
+        H[:, :] = 0.0
+        g[:] = 0.0
+        for i in range(n):
+            ai = abs(r[i])
+            wi = 1.0 if ai <= delta else delta / ai
+            jb = w[i] if idx[i] >= nseg else 0.0
+            for a in range(6):
+                g[a] += wi * r[i] * J[i, a]
+                for c in range(a, 6):
+                    H[a, c] += wi * J[i, a] * J[i, c]
+                H[a, 6] += wi * J[i, a] * jb
+            g[6] += wi * r[i] * jb
+            H[6, 6] += wi * jb * jb
+        for a in range(7):
+            for c in range(a):
+                H[a, c] = H[c, a]
+        H6[:, :] = 0.0
+        g6[:] = 0.0
+        _tilt_terms(G, R, H6, g6, 1.0)
+        for a in range(6):
+            g[a] += g6[a]
+            for c in range(6):
+                H[a, c] += H6[a, c]
+        H[6, 6] += b_weight
+        g[6] += b_weight * b
+        improved = False
+        for _ in range(10):
+            M = H.copy()
+            for a in range(7):
+                M[a, a] += lam * max(H[a, a], 1e-12)
+            s = np.linalg.solve(M, -g)
+            Rn = _rotvec_left(s[:3], R)
+            tn = t + s[3:6]
+            bn = b + s[6]
+            if tn[2] < min_depth:
+                lam *= 4.0
+                continue
+            _line_residuals(Rn, tn, P, w, cam, A, N, idx, rn, Jn)
+            for i in range(n):
+                if idx[i] >= nseg:
+                    rn[i] += w[i] * bn
+            cn = _huber_cost(rn, delta) + b_weight * bn * bn + _tilt_terms(G, Rn, no_A, g6, 1.0)
+            if cn < cost:
+                R, t, b = Rn, tn, bn
+                r, rn = rn, r
+                J, Jn = Jn, J
+                small = cost - cn < 1e-10 * (1.0 + cost)
+                cost = cn
+                lam = max(lam / 3.0, 1e-9)
+                improved = True
+                break
+            lam *= 4.0
+        if not improved or small:
+            break
+        sn = s[0] ** 2 + s[1] ** 2 + s[2] ** 2 + 1e4 * (s[3] ** 2 + s[4] ** 2 + s[5] ** 2) + 1e-4 * s[6] ** 2
+        if sn < 1e-12:
+            break
+    return R, t, it, cost, b
+
+
 def saturation_shoulder(image: np.ndarray, uv: np.ndarray, theta: np.ndarray, *,
                         search_px: float = 4.0, step_px: float = 0.25, drop: float = 6.0,
                         min_plateau: float = 230.0, min_contrast: float = 40.0):
@@ -1552,13 +1744,16 @@ def saturation_shoulder(image: np.ndarray, uv: np.ndarray, theta: np.ndarray, *,
 @dataclass
 class PolishResult:
     """Outcome of :func:`polish_pose`: the pose, LM iterations over all rounds, the number
-    of points associated in the last round and the RMS point-to-line distance there (px)."""
+    of points associated in the last round and the RMS point-to-line distance there (px);
+    ``shoulder_offset_px``: the shoulder targets' fitted common outward offset (px; 0 unless
+    ``shoulder_offset_sigma_px`` > 0)."""
 
     T_C_O: np.ndarray
     iterations: int
     n_associated: int
     rms_px: float
     rounds: int
+    shoulder_offset_px: float = 0.0
 
 
 def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
@@ -1570,7 +1765,8 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
                 min_depth_m: float = 0.1,
                 weights: Callable | None = None, max_step_px: float = 1.5,
                 image: np.ndarray | None = None, rim: Callable | None = None,
-                rim_drop: float = 6.0, rim_search_px: float = 4.0) -> PolishResult:
+                rim_drop: float = 6.0, rim_search_px: float = 4.0,
+                shoulder_offset_sigma_px: float = 0.0) -> PolishResult:
     """Sub-pixel polish of a refined pose on the ROI's line segments (see the section
     comment above). Each round takes the points of the template view nearest the current
     pose (``point_source``), projects them, associates each with the segment of similar
@@ -1592,7 +1788,12 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
     :func:`saturation_shoulder` of the image profile across them (their own target line
     through the shoulder, along the projected edge), which is where the saturated
     emitter ends rather than where its glare fades; rim points without a clear shoulder
-    get no residual."""
+    get no residual. How far out the clipped region reaches still depends on the emitter's
+    brightness at its rim (±0.4 px per lamp at ground-truth poses, lab s303 f600): with
+    ``shoulder_offset_sigma_px`` > 0 (and no ``prior_rot`` / ``prior_t``) one outward
+    offset common to the shoulder targets is fitted with the pose (prior N(0, σ²) px,
+    :func:`_polish_round_offset`), so it is not taken for a depth change; the housing's
+    segments then set the scale (``PolishResult.shoulder_offset_px``)."""
     T = np.array(T_init, float)
     if len(segments) == 0 or camera is None or not numba_supported(camera):
         return PolishResult(T, 0, 0, float("nan"), 0)
@@ -1638,6 +1839,11 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
         return idx, A, N, int(np.sum(idx >= 0))
 
     T_guard = T
+    # shoulder targets' common outward offset as a 7th unknown (σ > 0; needs the shoulder
+    # targets, and no anchor prior: prior_rot / prior_t are not combined with it)
+    use_b = (shoulder_offset_sigma_px > 0 and image is not None and rim is not None
+             and prior_rot == 0 and prior_t == 0)
+    b_off, b_weight = 0.0, (1.0 / float(shoulder_offset_sigma_px) ** 2 if shoulder_offset_sigma_px > 0 else 0.0)
     for k in range(1, int(rounds) + 1):
         P, D = points_at(R, t)
         if len(P) == 0:
@@ -1649,9 +1855,14 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
             break
         prev = idx
         w = np.ones(len(P)) if weights is None else np.ascontiguousarray(weights(P), np.float64)
-        R, t, it, c, acc = _polish_round(R, t, P, w, cam, A, N, idx,
-                                         float(huber_delta), int(iterations), float(min_depth_m),
-                                         Q, acc, G)
+        if use_b:
+            R, t, it, c, b_off = _polish_round_offset(R, t, P, w, cam, A, N, idx, float(huber_delta),
+                                                      int(iterations), float(min_depth_m), G,
+                                                      len(segments), b_off, b_weight)
+        else:
+            R, t, it, c, acc = _polish_round(R, t, P, w, cam, A, N, idx,
+                                             float(huber_delta), int(iterations), float(min_depth_m),
+                                             Q, acc, G)
         total += int(it)
         rms = math.sqrt(2 * c / max(n_ass, 1))  # ~RMS for inliers (Huber cost ~ r² there)
     out = np.eye(4)
@@ -1663,4 +1874,4 @@ def polish_pose(segments: SegmentSet, camera: Camera, T_init: np.ndarray,
     uv1, _ = project_edges(camera, out[:3, :3], out[:3, 3], P, np.zeros_like(P) + [1.0, 0, 0])
     if np.max(np.hypot(*(uv1 - uv0).T)) > max_step_px:
         return PolishResult(T, total, n_ass, rms, k)
-    return PolishResult(out, total, n_ass, rms, k)
+    return PolishResult(out, total, n_ass, rms, k, float(b_off))

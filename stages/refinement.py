@@ -85,6 +85,16 @@ the same code with the rules off and on; accepted sightings ≤ 10 m, ≥ 10°):
 sightings right in both runs are bit-identical. Left out, measured: taking off-image points
 out of D²CO itself (lab 346/351, but pose median 3.11 → 3.42 cm on the common sightings).
 
+Far, grazing lamps (not in the paper; ``identify_level_sigma_deg`` > 0, :func:`identify_level`): a
+shorter model traces a far lamp's thin outline by tilting 5–10° from level (model_2 on model_1 lamps
+at 7–10 m, 11–16°), and at its tilted pose its φ·F·IoU² ties with or beats the true model's. When a
+larger rival scores within ``identify_level_ratio`` of the winner and its pose is nearer level by
+``identify_level_tilt_margin_deg``, both are refined on with a strong level prior and compared
+there; only the choice changes. Lab s303, 600 frames, every 5th (/tmp/s7b/h/run.py): ids ≤ 10 m,
+≥ 10° 521/532 → 528/532, all accepted sightings on a lamp 566 → 586/607; lab s303 120 frames
+338/340 → 339/340 (frame 81, a lamp the border cuts); lab s404 and demo: no detection changed.
+Poses of the sightings identified as before are bit-identical.
+
 Emitter term (``emitter_iou_power`` > 0, :func:`emitter_overlap`): each refined model's
 identification score is multiplied by the IoU of its projected emitter with the blob's
 saturated region, to that power: a shorter model fitted on part of a longer lamp's
@@ -166,7 +176,7 @@ Output ``detections`` (parquet), one row per blob that had at least one selected
 ``fdcm_model_id``   (extra) the model FDCM chose (rank 0), to show what refinement changed
 ``coverage``        (extra) edge-coverage F of the identified model
 ``id_score``        (extra) the ``identify_by`` value of the identified model
-``fit``             (extra) JSON ``{model_id: {phi, p, r, f, id, it, pose[, e]}}`` per refined model
+``fit``             (extra) JSON ``{model_id: {phi, p, r, f, id, it, pose[, e][, lv]}}`` per refined model
 ==================  ==========================================================================
 """
 from __future__ import annotations
@@ -184,8 +194,8 @@ from shapely.geometry import box as shapely_box
 from lampflow.artifacts import ArrayTree
 from lampflow.camera import Camera
 from lampflow.d2co import (Coverage, DistanceTensor, EdgeMap, ImageGradient, SegmentSet,
-                           edge_coverage, polish_pose, project_and_score, project_edges, refine_pose,
-                           region_edge_pixels, score_points, subsample)
+                           edge_coverage, gather_round, polish_pose, project_and_score, project_edges,
+                           refine_pose, region_edge_pixels, score_points, subsample)
 from lampflow.templatedb import camera_dir_O, view_slice
 from lampflow.transforms import POSE_COLUMNS, pose_from_tq, pose_to_row
 
@@ -285,6 +295,12 @@ class TemplateViews:
         if idx is None:
             return v, pts, dirs
         return v, pts[idx], dirs[idx]
+
+    def round_points(self, T_C_O: np.ndarray, max_points: int, step_m: float):
+        """``(view_id, P, D, P + step_m·D)`` of :meth:`__call__`'s points, for a compiled
+        optimizer round (``lampflow.d2co.refine_pose``): one compiled gather, no numpy temporaries."""
+        v, pts, dirs, idx = self.visible(T_C_O, max_points)
+        return (v, *gather_round(pts, dirs, idx, step_m))
 
     def visible(self, T_C_O: np.ndarray, max_points: int = 0):
         """``(view_id, view points, view dirs, idx)``: what :meth:`__call__` returns is
@@ -413,6 +429,33 @@ def _in_ring(x, y, ring, m):
     return inside
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ring_box(ring):
+    """(xmin, xmax, ymin, ymax) of the ring's vertices."""
+    xmin, xmax = ring[0, 0], ring[0, 0]
+    ymin, ymax = ring[0, 1], ring[0, 1]
+    for i in range(1, ring.shape[0]):
+        xmin = min(xmin, ring[i, 0])
+        xmax = max(xmax, ring[i, 0])
+        ymin = min(ymin, ring[i, 1])
+        ymax = max(ymax, ring[i, 1])
+    return xmin, xmax, ymin, ymax
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ray_in_ring(P, k, c, eps, ring, m, xmin, xmax, ymin, ymax):
+    """Whether the ray from c through point k (z < eps) crosses z = 0 inside the ring
+    (within its bounding box first: outside it no odd number of crossings is possible)."""
+    if not P[k, 2] < eps:
+        return False
+    s = c[2] / (c[2] - P[k, 2])
+    x = c[0] + s * (P[k, 0] - c[0])
+    y = c[1] + s * (P[k, 1] - c[1])
+    if x < xmin or x > xmax or y < ymin or y > ymax:
+        return False
+    return _in_ring(x, y, ring, m)
+
+
 @numba.njit(cache=True, nogil=True)
 def _visible_strided(P, above, c, eps, ring, max_points):
     # TemplateViews.__call__'s indices in one pass: the points _behind_ring keeps (testing
@@ -423,25 +466,62 @@ def _visible_strided(P, above, c, eps, ring, max_points):
     # Hand-written: the numpy version (mask, flatnonzero, linspace, two gathers) cost a
     # fifth of each optimizer round.
     N = P.shape[0]
-    hidden = np.zeros(N, np.bool_)
     m = ring.shape[0] - 1
-    xmin, xmax = ring[0, 0], ring[0, 0]
-    ymin, ymax = ring[0, 1], ring[0, 1]
-    for i in range(1, ring.shape[0]):
-        xmin = min(xmin, ring[i, 0])
-        xmax = max(xmax, ring[i, 0])
-        ymin = min(ymin, ring[i, 1])
-        ymax = max(ymax, ring[i, 1])
+    xmin, xmax, ymin, ymax = _ring_box(ring)
+    # the hidden points as a sorted index list (``above`` is np.flatnonzero's: increasing),
+    # not an N-long mask: most views hide none (no ray crosses the ring's box), and then the
+    # kept points are range(N) and its subsample i·step, without a pass over N
+    hid = np.empty(above.shape[0], np.int64)
+    nh = 0
     for j in range(above.shape[0]):
         k = above[j]
-        if not P[k, 2] < eps:
-            continue
-        s = c[2] / (c[2] - P[k, 2])
-        x = c[0] + s * (P[k, 0] - c[0])
-        y = c[1] + s * (P[k, 1] - c[1])
-        if x < xmin or x > xmax or y < ymin or y > ymax:
-            continue
-        hidden[k] = _in_ring(x, y, ring, m)
+        if _ray_in_ring(P, k, c, eps, ring, m, xmin, xmax, ymin, ymax):
+            if nh > 0 and k <= hid[nh - 1]:
+                return _visible_strided_mask(P, above, c, eps, ring, max_points)  # not increasing
+            hid[nh] = k
+            nh += 1
+    n = N - nh
+    if max_points <= 0 or n <= max_points:
+        vis = np.empty(n, np.int64)
+        h, j = 0, 0
+        for k in range(N):
+            if h < nh and hid[h] == k:
+                h += 1
+            else:
+                vis[j] = k
+                j += 1
+        return vis
+    out = np.empty(max_points, np.int64)
+    if max_points == 1:
+        out[0] = _kth_kept(0, hid, nh, 0)[0]
+        return out
+    step = (n - 1) / (max_points - 1)
+    h = 0
+    for i in range(max_points):
+        yv = i * step if i < max_points - 1 else float(n - 1)
+        out[i], h = _kth_kept(int(np.rint(yv)), hid, nh, h)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _kth_kept(j, hid, nh, h):
+    """(index of the j-th point (0-based) not in the sorted list ``hid[:nh]``, the number of
+    hidden indices below it); ``h``: that number for an earlier (smaller) j, to walk on from."""
+    while h < nh and hid[h] <= j + h:
+        h += 1
+    return j + h, h
+
+
+@numba.njit(cache=True, nogil=True)
+def _visible_strided_mask(P, above, c, eps, ring, max_points):
+    # _visible_strided by an N-long mask (its first form), for an ``above`` not increasing
+    N = P.shape[0]
+    hidden = np.zeros(N, np.bool_)
+    m = ring.shape[0] - 1
+    xmin, xmax, ymin, ymax = _ring_box(ring)
+    for j in range(above.shape[0]):
+        k = above[j]
+        hidden[k] = _ray_in_ring(P, k, c, eps, ring, m, xmin, xmax, ymin, ymax)
     vis = np.empty(N, np.int64)
     n = 0
     for k in range(N):
@@ -708,7 +788,8 @@ def polish_result(m: str, res, segments: SegmentSet | None, views: dict, camera:
                      max_step_px=float(params.get("polish_max_step_px", 1.5)),
                      min_depth_m=float(params["min_depth_m"]),
                      image=frame if params.get("polish_shoulder", True) else None, rim=rim,
-                     rim_drop=float(params.get("polish_shoulder_drop", 6.0)))
+                     rim_drop=float(params.get("polish_shoulder_drop", 6.0)),
+                     shoulder_offset_sigma_px=float(params.get("polish_shoulder_offset_sigma_px", 0.0)))
     return type(res)(T_C_O=pr.T_C_O, iterations=res.iterations, converged=res.converged,
                      cost=res.cost, view_id=res.view_id, n_points=res.n_points)
 
@@ -766,9 +847,15 @@ def _hull_candidates(p: np.ndarray) -> np.ndarray:
     (leftmost, topmost, rightmost, bottommost; Akl–Toussaint): they cannot be hull
     vertices, so ``cv2.convexHull`` gives the same polygon from far fewer of the blob's
     ~3·10⁴ projected points (the sort was 5 % of the stage). Degenerate quadrilaterals
-    (repeated extremes) filter nothing."""
+    (repeated extremes) filter nothing. A float32 (N, 2) ``p`` without NaN is filtered by
+    the octagon of eight extremes instead (:func:`_hull_keep`, a subset of the same
+    candidates: the same hull)."""
     if len(p) < 8:
         return p
+    if p.dtype == np.float32 and p.ndim == 2 and p.shape[1] == 2:
+        keep = _hull_keep(np.ascontiguousarray(p))  # the octagon's candidates (fewer: a subset of these)
+        if keep is not None:
+            return p[keep]
     q = p[[np.argmin(p[:, 0]), np.argmin(p[:, 1]), np.argmax(p[:, 0]), np.argmax(p[:, 1])]].astype(np.float64)
     x, y = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
     cross = [(q[(i + 1) % 4, 0] - q[i, 0]) * (y - q[i, 1]) - (q[(i + 1) % 4, 1] - q[i, 1]) * (x - q[i, 0])
@@ -776,6 +863,66 @@ def _hull_candidates(p: np.ndarray) -> np.ndarray:
     inside = ((cross[0] > 0) & (cross[1] > 0) & (cross[2] > 0) & (cross[3] > 0)) | \
              ((cross[0] < 0) & (cross[1] < 0) & (cross[2] < 0) & (cross[3] < 0))
     return np.ascontiguousarray(p[~inside])
+
+
+@numba.njit(cache=True, nogil=True)
+def _hull_keep(p):
+    # indices (in order) of the points of a float32 (N, 2) array not strictly inside the
+    # octagon of its extreme points in the directions x, x+y, y, y−x, −x, −x−y, −y, x−y
+    # (float64 sums of the float32 values; the first extreme of each, as argmax): they cannot
+    # be hull vertices or lie on the hull, so cv2.convexHull gives the same polygon from a
+    # third of the quadrilateral's candidates (lab s303: 20.8k points, quadrilateral 7.6k,
+    # octagon 2.5k; hull 2.1× faster). Strictly inside = strictly on one side of all eight
+    # edges (all float64 cross products > 0, or all < 0; repeated extremes are one vertex,
+    # fewer than 3: nothing filtered). None when a coordinate is NaN: the numpy path.
+    n = p.shape[0]
+    best = np.empty(8)
+    arg = np.zeros(8, np.int64)
+    for k in range(n):
+        x = np.float64(p[k, 0])
+        y = np.float64(p[k, 1])
+        if x != x or y != y:
+            return None
+        val = (x, x + y, y, y - x, -x, -(x + y), -y, x - y)
+        for j in range(8):
+            if k == 0 or val[j] > best[j]:
+                best[j] = val[j]
+                arg[j] = k
+    # the octagon's vertices without repeats (a repeated extreme is a zero-length edge,
+    # whose cross product 0 would keep every point)
+    qx = np.empty(9)
+    qy = np.empty(9)
+    nv = 0
+    for j in range(8):
+        x = np.float64(p[arg[j], 0])
+        y = np.float64(p[arg[j], 1])
+        if nv == 0 or x != qx[nv - 1] or y != qy[nv - 1]:
+            qx[nv] = x
+            qy[nv] = y
+            nv += 1
+    while nv > 1 and qx[nv - 1] == qx[0] and qy[nv - 1] == qy[0]:
+        nv -= 1
+    keep = np.empty(n, np.int64)
+    if nv < 3:
+        for k in range(n):
+            keep[k] = k
+        return keep
+    qx[nv] = qx[0]
+    qy[nv] = qy[0]
+    m = 0
+    for k in range(n):
+        x = np.float64(p[k, 0])
+        y = np.float64(p[k, 1])
+        pos = 0
+        neg = 0
+        for i in range(nv):
+            c = (qx[i + 1] - qx[i]) * (y - qy[i]) - (qy[i + 1] - qy[i]) * (x - qx[i])
+            pos += c > 0
+            neg += c < 0
+        if not (pos == nv or neg == nv):
+            keep[m] = k
+            m += 1
+    return keep[:m]
 
 
 def score_results(results: dict, edges: EdgeMap, params: dict) -> None:
@@ -1002,9 +1149,10 @@ def _lit_mask(camera: Camera, T_C_O: np.ndarray, lit: LitRegion, shape: tuple, s
             fmax = np.maximum.reduceat(uv, starts, axis=0)
             fmin = np.minimum.reduceat(uv, starts, axis=0)
             hit = (fmax >= lo).all(1) & (fmin <= hi).all(1)
+            fill, line8 = cv2.fillPoly, cv2.LINE_8
             for s, e in zip(starts[hit].tolist(), (starts + n)[hit].tolist()):
                 # one fill per face: cv2.fillPoly's even-odd rule would cancel overlaps
-                cv2.fillPoly(mk, [uv[s:e]], 0, cv2.LINE_8, 4)
+                fill(mk, [uv[s:e]], 0, line8, 4)
     fraction = float(np.count_nonzero(mk)) / max(n_open, 1.0)
     return opening, fraction, (x0, y0), uvo
 
@@ -1075,8 +1223,8 @@ def emitter_overlap(frame: np.ndarray, camera: Camera, poses: dict, catalogue, T
     touch = touch[touch > 0]
     if not len(touch):
         return {}
-    blob = np.isin(lab, touch)
-    a_blob = float(blob.sum())
+    blob = (lab == touch[0]) if len(touch) == 1 else np.isin(lab, touch)  # (the same mask; isin's sort is 10x dearer)
+    a_blob = float(np.count_nonzero(blob))
     out, raw, fill = {}, {}, {}
     for m, T in poses.items():
         rho, uv = 1.0, None
@@ -1276,6 +1424,65 @@ def identify_in_image(results: dict, camera: Camera, params: dict) -> None:
         v["id"] = identification_score((v["phi"] * n - off * (n - n_in)) / n_in, v["cov"], how)
 
 
+def identify_level(results: dict, best: str, tensor, camera: Camera, views: dict, opt: dict, gradient, score_opt: dict,
+                   edges, frame, catalogue, T_chosen, chosen_model: str, params: dict) -> str:
+    """The blob's model, checked against a larger rival that fits the lamp nearer level
+    (``identify_level_sigma_deg`` > 0, needs the frame's pose; not in the paper).
+
+    A model shorter than the lamp can trace a far, grazing lamp's outline — a thin parallelogram,
+    widened by glare — by tilting: model_2 on model_1 lamps at 7–10 m and 11–16° above the emitter
+    plane, refined to 0.7× the distance and 5–10° from level (the level-mounting prior of
+    ``tilt_sigma_deg`` gives way to 300 points' residuals), while model_1's own fit, drawn short by
+    the glare edge, covers the lit blob less well. φ·F·IoU² then ties or goes to model_2: 7 of the
+    11 identification errors of lab s303's 600-frame survey (every 5th frame).
+
+    Rivals: models with a larger emitter (area > 1.1×) whose identification score is at least
+    ``identify_level_ratio`` × the winner's and whose D²CO pose is at least
+    ``identify_level_tilt_margin_deg`` nearer level (world tilt through the frame's ``R_W_C``) than
+    the winner's. The winner and its rivals are refined on from their poses with the level prior at
+    σ = ``identify_level_sigma_deg`` (``identify_level_iterations`` more iterations), scored as
+    usual (φ, coverage, in-image φ, the emitter term), and the best of them there is the blob's
+    model. Only the choice changes: the model's pose, φ and ``fit`` entry stay those of the
+    ordinary refinement (the level fits' identification scores are ``fit[m]["lv"]``).
+
+    Only larger rivals (``identify_level_larger_only``, the default): a lamp partly hidden or cut by
+    the border shows a level shorter lamp, and there a shorter rival refined level took the
+    sighting from the true model. With rivals of either size (σ 0.2, tilt margin 0 or 1.5°) every switch
+    from model_1 to model_2 was wrong: 5 on lab s303's 600 frames (475 L034, 56 % visible; 80
+    L003, cut by the border; 120 L025 and two beyond 10 m), 1 on its 120 frames (119 L025)."""
+    from lampflow.d2co import world_tilt_deg
+    ratio = float(params.get("identify_level_ratio", 0.7))
+    margin = float(params.get("identify_level_tilt_margin_deg", 0.5))
+    larger = bool(params.get("identify_level_larger_only", True))
+    top = results[best]["id"]
+    if not top > 0:
+        return best
+    R_W_C = opt["R_W_C"]
+    a_best = emitter_area(catalogue, best)
+    t_best = world_tilt_deg(results[best]["res"].T_C_O, R_W_C)
+    rivals = [m for m, v in results.items()
+              if m != best and v["id"] >= ratio * top
+              and (emitter_area(catalogue, m) > 1.1 * a_best if larger
+                   else abs(emitter_area(catalogue, m) - a_best) > 0.1 * a_best)
+              and t_best - world_tilt_deg(v["res"].T_C_O, R_W_C) >= margin]
+    if not rivals:
+        return best
+    o = dict(opt, tilt_sigma_deg=float(params["identify_level_sigma_deg"]),
+             max_iterations=int(params.get("identify_level_iterations", 30)))
+    con = [best] + rivals
+    lv = {m: dict(v) for m, v in results.items()}  # the other models keep their fits (the lamp region)
+    for m in con:
+        lv[m] = self_eval(m, refine_pose(tensor, camera, results[m]["res"].T_C_O, views[m], **o), views, camera,
+                          gradient, score_opt)
+    score_results(lv, edges, params)
+    if params.get("identify_in_image", False):
+        identify_in_image(lv, camera, params)
+    apply_emitter_term(lv, frame, camera, catalogue, T_chosen, chosen_model, params)
+    for m in con:
+        results[m]["lv"] = lv[m]["id"]
+    return max(con, key=lambda m: lv[m]["id"])
+
+
 def _poses_tq(Ts: list) -> np.ndarray:
     """``lampflow.transforms.pose_to_tq`` of several 4×4 poses, (N, 7), with one
     ``Rotation.from_matrix`` call (bit-identical: scipy treats each matrix of a stack
@@ -1439,6 +1646,9 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
             apply_emitter_term(results, frame, camera, catalogue, T_chosen, chosen_model, params)
         # Highest identification score wins; ties (rare) go to the better FDCM rank (dict order).
         best = max(results, key=lambda m: results[m]["id"])
+        if float(params.get("identify_level_sigma_deg", 0.0)) > 0 and opt["R_W_C"] is not None and catalogue is not None:
+            best = identify_level(results, best, tensor, camera, views, opt, gradient, score_opt, edges, frame,
+                                  catalogue, T_chosen, chosen_model, params)
         if polish == "winner":
             # the identified model only: its pose polished, φ re-scored at that pose
             # (identification, coverage and id_score stay those of the D²CO pose)
@@ -1466,6 +1676,7 @@ def refine_detections(frame: np.ndarray, camera: Camera, selection: pd.DataFrame
                                             "r": round(v["cov"].recall, 4), "f": round(v["cov"].f, 4),
                                             "id": round(v["id"], 4), "it": int(v["res"].iterations),
                                             **({"e": round(float(v["e"]), 4)} if np.isfinite(v.get("e", np.nan)) else {}),
+                                            **({"lv": round(float(v["lv"]), 4)} if "lv" in v else {}),
                                             "pose": [round(float(x), 5) for x in fit_tq[m]]}
                                         for m, v in results.items()}
                                      | {m: {"rejected": True, "it": int(r.iterations), "cost": round(float(r.cost), 4),

@@ -623,3 +623,104 @@ def test_polish_takes_the_lip_edge_as_the_lit_outline():
     m = RimMask(corners)
     target, drop = m.classify(P, np.array([0.0, 0.0, 3.0]))
     assert np.array_equal(target, m(P)) and not drop.any()
+
+
+def test_shoulder_offset_unknown_takes_the_glare_level_out_of_the_depth():
+    """How far the clipped emitter reaches outside its outline depends on how bright it is:
+    the same saturated lamp drawn at emitter radiance 2 and 12 (x saturation), polished
+    from its true pose. With the shoulder targets taken as they are, the depth follows the
+    brightness (measured: +0.57/+0.98/+2.16 cm at 2 against −0.09/−0.37/−0.51 cm at 12);
+    with their common outward offset fitted too (``shoulder_offset_sigma_px``) the two
+    agree to 0.03–0.60 cm, and the fitted offset is the larger for the brighter emitter
+    (−1.0 against −0.2 px). The default (σ 0) is the plain polish."""
+    P, D = lamp_edges()
+    rim = np.zeros(len(P), bool)
+    rim[:len(rect_edges(0.58, 0.16)[0])] = True
+    rim_of = lambda Q: rim[:len(Q)] if len(Q) == len(P) else np.zeros(len(Q), bool)  # noqa: E731
+    src = lambda _T, max_points=0: (0, P, D)  # noqa: E731
+    for seed in range(3):
+        T = true_pose(yaw_deg=20 + 30 * seed, tilt_deg=30 + 10 * seed, t=(0.2, -0.1, 2.4 + 0.4 * seed))
+        depth, offset = {0.0: [], 0.5: []}, []
+        for radiance in (2.0, 12.0):
+            img = draw_saturated_frame(T, seed=seed, emitter_radiance=radiance)
+            tens, _ = tensor_for(img, T)
+            segs = SegmentSet.from_array(tens.segments, offset_px=0.125)
+            segs = segs.subset(segs.bright_side(img) < 240)
+            for sigma in depth:
+                pol = polish_pose(segs, CAM, T, src, max_points=len(P), image=img, rim=rim_of,
+                                  max_step_px=4.0, shoulder_offset_sigma_px=sigma)
+                assert pol.n_associated >= 12 and not np.array_equal(pol.T_C_O, T)
+                depth[sigma].append(np.linalg.norm(pol.T_C_O[:3, 3]) - np.linalg.norm(T[:3, 3]))
+                if sigma:
+                    offset.append(pol.shoulder_offset_px)
+                else:
+                    assert pol.shoulder_offset_px == 0.0
+                    plain = polish_pose(segs, CAM, T, src, max_points=len(P), image=img, rim=rim_of, max_step_px=4.0)
+                    assert np.array_equal(plain.T_C_O, pol.T_C_O)
+        spread = {s: abs(d[1] - d[0]) for s, d in depth.items()}
+        assert spread[0.5] < 0.5 * spread[0.0], (seed, depth)
+        assert abs(depth[0.5][1]) < 0.02, (seed, depth)
+        assert offset[1] > offset[0] + 0.3, (seed, offset)
+
+
+def test_round_points_fast_path_gives_the_same_fit():
+    """refine_pose's compiled round from a point source's ``round_points`` (one compiled gather,
+    subsample and P + step·D; issue 10) is the very fit — pose bit for bit, iterations, cost,
+    evaluations — of the numpy path from the plain point source."""
+    from lampflow.d2co import gather_round, subsample
+    P, D = lamp_edges()
+    T = true_pose()
+    _, dt = tensor_for(draw_frame(T), T)
+
+    class Source:
+        accepts_max_points = True
+
+        def __call__(self, T_, max_points=0):
+            idx = subsample(len(P), max_points)
+            return 0, P[idx], D[idx]
+
+        def round_points(self, T_, max_points, step_m):
+            return (0, *gather_round(P, D, None, step_m, max_points))
+
+    rng = np.random.default_rng(5)
+    for max_points in (0, 57, 120):
+        T0 = perturb(T, rng, rot_deg=2.0, trans_m=0.03)
+        a = refine_pose(dt, CAM, T0, lambda _T: (0, P, D), max_iterations=60, max_points=max_points,
+                        stop_motion_px=0.02)
+        b = refine_pose(dt, CAM, T0, Source(), max_iterations=60, max_points=max_points, stop_motion_px=0.02)
+        assert a.T_C_O.tobytes() == b.T_C_O.tobytes()
+        assert (a.iterations, a.converged, a.cost, a.n_points, a.evaluations) == \
+            (b.iterations, b.converged, b.cost, b.n_points, b.evaluations)
+        assert a.n_points == (max_points or len(P))
+
+
+def test_coverage_points_equal_the_numpy_passes():
+    """edge_coverage's compiled pass (_coverage_points) gives the pixels and orientation bins of
+    its former numpy lines (rint, the in-image mask, np.mod(θ, π)·B/π, astype, min) exactly,
+    at half pixels, multiples of ±π, −0, NaN and ±inf angles and coordinates off the image."""
+    from lampflow.d2co import _coverage_points
+    rng = np.random.default_rng(7)
+    H, W, B = 90, 120, 8
+    for trial in range(200):
+        n = int(rng.integers(1, 400))
+        uv = np.c_[rng.uniform(-5, W + 5, n), rng.uniform(-5, H + 5, n)]
+        half = rng.random(n) < 0.2
+        uv[half] = np.floor(uv[half]) + 0.5
+        th = rng.uniform(-7, 7, n)
+        k = rng.random(n)
+        th[k < 0.1] = np.pi * rng.integers(-2, 3, int((k < 0.1).sum()))
+        th[(k >= 0.1) & (k < 0.15)] = -np.pi / B * rng.integers(0, B + 1, int(((k >= 0.1) & (k < 0.15)).sum()))
+        th[(k >= 0.15) & (k < 0.17)] = -0.0
+        th[(k >= 0.17) & (k < 0.18)] = np.nan
+        th[(k >= 0.18) & (k < 0.19)] = np.inf
+        if trial % 5 == 0:
+            uv[0] = np.nan
+            uv[-1] = 1e300
+        pu = np.rint(uv[:, 0]).astype(np.int64)
+        pv = np.rint(uv[:, 1]).astype(np.int64)
+        inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        with np.errstate(invalid="ignore"):
+            pb = np.minimum((np.mod(th, np.pi) * (B / np.pi)).astype(np.int64), B - 1)
+        got = _coverage_points(uv, th, H, W, B)
+        for a, b in zip(got, (pv[inside], pu[inside], pb[inside])):
+            np.testing.assert_array_equal(a, b)

@@ -51,7 +51,7 @@ def lamp_pose(yaw_deg, tilt_deg, t):
     return make_pose(R, t)
 
 
-def render_lamp(model, T_C_O, seed=0):
+def render_lamp(model, T_C_O, seed=0, camera=None, dome=False):
     import trimesh
     mesh = model.mesh.copy()
     n, c = mesh.face_normals, mesh.triangles_center
@@ -63,22 +63,32 @@ def render_lamp(model, T_C_O, seed=0):
     grey[emitter] = 255
     mesh.visual = trimesh.visual.ColorVisuals(
         mesh, face_colors=np.c_[grey, grey, grey, np.full(len(grey), 255)].astype(np.uint8))
-    return render_under_ceiling([mesh], T_C_O, seed)
+    return render_under_ceiling([mesh], T_C_O, seed, camera, dome)
 
 
-def render_under_ceiling(parts, T_C_O, seed):
-    """Flat-shaded render of ``parts`` (the first: the lamp body) below a grey ceiling, with noise."""
+def render_under_ceiling(parts, T_C_O, seed, camera=None, dome=False):
+    """Flat-shaded render of ``parts`` (the first: the lamp body) below a grey ceiling, with noise;
+    with ``camera`` (default CAM); with ``dome`` the ceiling 400 m across and a grey sphere (60 m)
+    around the scene, for grazing views that would see past an 8 m ceiling."""
     import pyrender
     import trimesh
     zc = parts[0].bounds[0, 2] - 0.05
-    ceiling = trimesh.Trimesh(vertices=[[-4, -4, zc], [4, -4, zc], [4, 4, zc], [-4, 4, zc]],
+    h = 200.0 if dome else 4.0
+    ceiling = trimesh.Trimesh(vertices=[[-h, -h, zc], [h, -h, zc], [h, h, zc], [-h, h, zc]],
                               faces=[[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]])
     ceiling.visual = trimesh.visual.ColorVisuals(
         ceiling, face_colors=np.tile([125, 125, 125, 255], (4, 1)).astype(np.uint8))
+    extra = []
+    if dome:
+        sphere = trimesh.creation.icosphere(subdivisions=2, radius=60.0)
+        sphere = trimesh.Trimesh(sphere.vertices, np.r_[sphere.faces, sphere.faces[:, ::-1]], process=False)
+        sphere.visual = trimesh.visual.ColorVisuals(
+            sphere, face_colors=np.tile([90, 90, 90, 255], (len(sphere.faces), 1)).astype(np.uint8))
+        extra.append(sphere)
     scene = pyrender.Scene(ambient_light=np.ones(3))
-    for part in (*parts, ceiling):
+    for part in (*parts, ceiling, *extra):
         scene.add(pyrender.Mesh.from_trimesh(part, smooth=False))
-    color, _ = rendering.render(scene, CAM, invert(T_C_O), flags=pyrender.RenderFlags.FLAT)
+    color, _ = rendering.render(scene, CAM if camera is None else camera, invert(T_C_O), flags=pyrender.RenderFlags.FLAT)
     img = color[..., 0].astype(float)
     img += np.random.default_rng(seed).normal(0, 1.5, img.shape)
     return np.clip(img, 0, 255).astype(np.uint8)
@@ -782,3 +792,127 @@ def test_emitter_term_equals_its_full_frame_definition(catalogue, case):
     if case == "cut_by_border":  # the polygon really runs out of the frame
         uv = CAM.project(T, np.asarray(catalogue.models["model_1"].emitter_corners, float))
         assert uv[:, 1].max() > CAM.height, uv
+
+
+# A far, grazing model_1 lamp (12 m, 12° above its emitter plane, seen end-on) with the lab's
+# camera (f 520 px, 640×480): its saturated emitter is an 8 × 11 px patch, widened by the camera's
+# glare. The selection is what the candidates stage hands over there: model_4 / model_1 at the PnP
+# of the blob (0.83× the distance: the glare-widened outline looks nearer) and model_2 at its own
+# PnP on those corners (grown 1.5 px), 14° from level. Refined, model_2 (0.80× the distance, 5.7°
+# from level) beats model_1 (0.83×, 2.4°) on its emitter IoU, as in the lab's 600-frame survey.
+FAR_CAM = Camera(K=np.array([[520.0, 0, 320], [0, 520.0, 240], [0, 0, 1]]), width=640, height=480)
+FAR_T = lamp_pose(90.0, 79.0, (0.1, 0.2, 12.0))
+FAR_MODELS = ("model_1", "model_2", "model_4")
+
+
+@pytest.fixture(scope="module")
+def far_db(catalogue):
+    return templates_near(catalogue, [FAR_T], models=FAR_MODELS)
+
+
+def far_inputs(catalogue, db, seed=5):
+    """:func:`render_lamp` with FAR_CAM, a grey dome around the scene (the ceiling reaches the
+    horizon at 12°) and the synthetic camera's glare (``lampflow.synth.effects``: the emitter 10×
+    over saturation, bloom, sensor blur and noise); tensors, ROI, the selection above and a frame
+    pose in which the lamp hangs level."""
+    import cv2
+    from lampflow.synth.effects import bloom, sensor
+    T = FAR_T
+    img = render_lamp(catalogue.models["model_1"], T, seed, camera=FAR_CAM, dome=True)
+    rad = img.astype(np.float32) / 255.0 * 0.85
+    rad[img >= 254] = 10.0
+    rng = np.random.default_rng(seed)
+    img = sensor(bloom(rad), rng)
+    uv = FAR_CAM.project(T, np.asarray(db["models/model_1/bbox_extent_O"], float))
+    x0, y0 = np.floor(uv.min(0) - 30).astype(int)
+    x1, y1 = np.ceil(uv.max(0) + 30).astype(int)
+    tens = chamfer.build_tensors(img, (x0, y0, x1, y1), penalty_px_per_bin=6 * np.pi / 60)
+    tensors = ArrayTree({"roi_0/dt3_smooth": tens.dt3_smooth, "roi_0/segments": tens.segments})
+    x0, y0, x1, y1 = tens.box
+    rois = pd.DataFrame([{"roi_id": 0, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "blob_ids": json.dumps([0])}])
+    T1 = perturb(T, rng, 1.0, 0.02)
+    T1[:3, 3] *= 0.83
+    c = FAR_CAM.project(T, catalogue.models["model_1"].emitter_corners)
+    c = c + 1.5 * (c - c.mean(0)) / np.linalg.norm(c - c.mean(0), axis=1, keepdims=True)
+    ok, rv, tv = cv2.solvePnP(np.asarray(catalogue.models["model_2"].emitter_corners, float), c.reshape(-1, 1, 2),
+                              FAR_CAM.K, FAR_CAM.dist, flags=cv2.SOLVEPNP_IPPE)
+    assert ok
+    T2 = make_pose(Rotation.from_rotvec(rv.ravel()), tv.ravel())
+    sel = pd.DataFrame([{"blob_id": 0, "model_id": m, "hyp_id": r, "view_id": 0, "cost": 0.10 + 0.01 * r,
+                         "du_px": 0.0, "dv_px": 0.0, **pose_to_row(Tm), "rank": r, "chosen": r == 0}
+                        for r, (m, Tm) in enumerate((("model_4", T1), ("model_1", T1), ("model_2", T2)))])
+    T_W_D = np.eye(4)
+    T_W_D[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ T[:3, :3].T
+    return img, tensors, rois, sel, T_W_D
+
+
+def test_far_grazing_lamp_is_not_taken_for_a_shorter_tilted_model(catalogue, far_db):
+    """``identify_level_sigma_deg``: the far, grazing model_1 lamp above is identified as model_1,
+    its pose within 20 % of the distance and nearer the truth than model_2's. Without the rule (0)
+    it is model_2, which traces the thin outline only 5.7° from level: refined level, model_2 no
+    longer fits (its level identification score below half of model_1's)."""
+    from lampflow.d2co import world_tilt_deg
+    from lampflow.transforms import pose_from_tq
+    img, tensors, rois, sel, T_W_D = far_inputs(catalogue, far_db)
+    R_W_C = T_W_D[:3, :3]
+    assert world_tilt_deg(FAR_T, R_W_C) < 1e-6 and world_tilt_deg(pose_from_row(sel.iloc[2]), R_W_C) > 3.0
+
+    def run(**over):
+        return refine_detections(img, FAR_CAM, sel, tensors, rois, far_db, catalogue, T_W_D,
+                                 params={**PARAMS, **over})["detections"].iloc[0]
+
+    assert PARAMS["identify_level_sigma_deg"] > 0
+    old = run(identify_level_sigma_deg=0.0)
+    assert old["model_id"] == "model_2", old["fit"]
+    fit = json.loads(old["fit"])
+    assert world_tilt_deg(pose_from_tq(fit["model_2"]["pose"]), R_W_C) > world_tilt_deg(
+        pose_from_tq(fit["model_1"]["pose"]), R_W_C) + PARAMS["identify_level_tilt_margin_deg"]
+    d = run()
+    assert d["model_id"] == "model_1", d["fit"]
+    fit = json.loads(d["fit"])
+    assert fit["model_2"]["lv"] < 0.5 * fit["model_1"]["lv"], fit
+    # D²CO fits this lamp's glare-widened outline 17 % short (the lab's far sightings: 15-20 %)
+    e_t = np.linalg.norm(pose_from_row(d)[:3, 3] - FAR_T[:3, 3])
+    e_old = np.linalg.norm(pose_from_row(old)[:3, 3] - FAR_T[:3, 3])
+    assert e_t < 0.2 * np.linalg.norm(FAR_T[:3, 3]) and e_t < e_old, (e_t, e_old)
+
+
+def test_round_points_are_the_point_sources_points(catalogue, db):
+    """TemplateViews.round_points (refine_pose's compiled round) gives the points and
+    directions of ``tv(T, max_points)`` and their step points P + 0.01·D bit for bit."""
+    rng = np.random.default_rng(12)
+    for m in MODELS:
+        tv = TemplateViews(db, m, body_z_min(catalogue, m), catalogue.models[m].emitter_corners)
+        for _, y, a, t, _ in CASES:
+            T = perturb(lamp_pose(y, a, t), rng, rot_deg=5.0, trans_m=0.2)
+            for mp in (0, 300):
+                v, P, D = tv(T, max_points=mp)
+                v2, P2, D2, Pd = tv.round_points(T, mp, 0.01)
+                assert v2 == v and P2.flags.c_contiguous and Pd.flags.c_contiguous
+                assert P2.tobytes() == np.ascontiguousarray(P).tobytes()
+                assert D2.tobytes() == np.ascontiguousarray(D).tobytes()
+                assert Pd.tobytes() == np.ascontiguousarray(P + 0.01 * D).tobytes()
+
+
+def test_hull_candidates_keep_the_hull():
+    """The octagon filter of _hull_candidates (float32 points) keeps a subset of the
+    quadrilateral's candidates, and cv2.convexHull of them is the hull of all the points."""
+    from lampflow.stages.refinement import _hull_candidates
+    rng = np.random.default_rng(13)
+    fewer = 0
+    for trial in range(300):
+        n = int(rng.integers(8, 4000))
+        p = (rng.normal(size=(n, 2)) * rng.uniform(1, 200, 2) + rng.uniform(0, 600, 2)).astype(np.float32)
+        if trial % 3 == 0:
+            p = np.round(p)  # ties and collinear points
+        if trial % 4 == 0:
+            p[rng.integers(0, n, 6)] = p[0]
+        kept = _hull_candidates(p)
+        quad = _hull_candidates(p.astype(np.float64)).astype(np.float32)  # the numpy quadrilateral
+        assert kept.dtype == np.float32 and len(kept) <= len(quad)
+        assert {tuple(x) for x in kept.tolist()} <= {tuple(x) for x in quad.tolist()}
+        np.testing.assert_array_equal(cv2.convexHull(kept), cv2.convexHull(p))
+        fewer += len(kept) < len(quad)
+    assert fewer > 250
+    p = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5], [np.nan, 0.2], [0.2, 0.3], [0.7, 0.4]], np.float32)
+    np.testing.assert_array_equal(_hull_candidates(p), p)  # NaN: nothing filtered (numpy's argmin rule)
