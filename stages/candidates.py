@@ -897,6 +897,16 @@ def thin_blob_outlines(blobs: list[dict[str, Any]], smooth: np.ndarray, mask: np
     return kept
 
 
+def _chain_axes(c0: np.ndarray, c1: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Unit direction from centroid ``c0`` to ``c1`` and its left normal; None when they coincide."""
+    u = c1 - c0
+    L = np.hypot(*u)
+    if L <= 0:
+        return None
+    u = u / L
+    return u, np.array([-u[1], u[0]])
+
+
 def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, align_min: float = 0.75,
                   max_depth_ratio: float = 1.5, max_gap_depth: float = 4.0,
                   min_fill: float = 0.15, end_gap_tol: float = 0.0, border_clip: float = 0.0,
@@ -994,12 +1004,10 @@ def louvre_groups(contours: list, peak: list[bool], gap_ratio: float = 2.0, alig
         polys[j] = MultiPoint(h).convex_hull     # a point or segment when degenerate
     pairs, gaps, relaxed = [], {}, set()
     for a, b in near_pairs:
-        u = cen[b] - cen[a]
-        L = np.hypot(*u)
-        if L <= 0:
+        axes = _chain_axes(cen[a], cen[b])
+        if axes is None:
             continue
-        u /= L
-        n = np.array([-u[1], u[0]])
+        u, n = axes
         pa, pb = hulls[a] - cen[a], hulls[b] - cen[a]
         ua, ub, na, nb = pa @ u, pb @ u, pa @ n, pb @ n
         # hull vertices are pixel centres: +1 px for the extent of the pixel squares
@@ -1073,12 +1081,10 @@ def _louvre_chain_ends(chain_pairs, idx, hulls, cen, polys, gaps, near_pairs, al
             for p in list(nbr[e]):
                 if (p, e) not in gaps:
                     continue
-                u = cen[e] - cen[p]
-                L = np.hypot(*u)
-                if L <= 0:
+                axes = _chain_axes(cen[p], cen[e])
+                if axes is None:
                     continue
-                u /= L
-                n = np.array([-u[1], u[0]])
+                u, n = axes
                 pe = hulls[e] - cen[e]
                 ne, te = pe @ n, np.ptp(pe @ u) + 1.0
                 for s in near.get(e, ()):
